@@ -1,0 +1,92 @@
+//! Camera geometry shared by every stage: pinhole intrinsics and rigid poses.
+
+use nalgebra::{Matrix3, Matrix4};
+
+/// Pinhole intrinsics in pixels (x right, y down, pixel centres at +0.5).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    pub fn matrix(&self) -> Matrix3<f64> {
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+
+    /// Reads the upper-left 3x3 block of a 3x3 or 4x4 matrix.
+    pub fn from_matrix_rows(m: &[[f64; 3]; 3]) -> Self {
+        Intrinsics { fx: m[0][0], fy: m[1][1], cx: m[0][2], cy: m[1][2] }
+    }
+
+    /// The same camera seen in an image scaled by `s` (both axes).
+    pub fn scaled(&self, s: f64) -> Self {
+        Intrinsics { fx: self.fx * s, fy: self.fy * s, cx: self.cx * s, cy: self.cy * s }
+    }
+}
+
+/// A rigid 4x4 camera-to-world transform, f64.
+pub type Pose = Matrix4<f64>;
+
+/// Relative transform mapping camera-`a` coordinates into camera-`b` coordinates,
+/// given both camera-to-world poses: `inv(P_b) * P_a` (reference spec 1.3).
+pub fn relative_pose(p_a: &Pose, p_b: &Pose) -> Pose {
+    rigid_inverse(p_b) * p_a
+}
+
+/// Inverse of a rigid transform without a general matrix inverse.
+pub fn rigid_inverse(p: &Pose) -> Pose {
+    let r = p.fixed_view::<3, 3>(0, 0).transpose();
+    let t = -(r * p.fixed_view::<3, 1>(0, 3));
+    let mut out = Pose::identity();
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+    out
+}
+
+/// The 12 numbers of the upper 3x4 block, row-major (R|t).
+pub fn pose_3x4_row_major(p: &Pose) -> [f64; 12] {
+    let mut out = [0.0; 12];
+    for r in 0..3 {
+        for c in 0..4 {
+            out[r * 4 + c] = p[(r, c)];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Pose {
+        let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+        let mut p = Pose::identity();
+        p.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        p.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+        p
+    }
+
+    #[test]
+    fn relative_pose_maps_camera_a_points_to_camera_b() {
+        let pa = pose(Vector3::new(0.2, 1.0, 0.1), 0.3, Vector3::new(1.0, 0.5, -0.2));
+        let pb = pose(Vector3::new(-0.4, 0.3, 1.0), -0.7, Vector3::new(-0.3, 2.0, 0.4));
+        let x_a = nalgebra::Vector4::new(0.3, -0.2, 2.5, 1.0);
+        let world = pa * x_a;
+        let x_b_expected = pb.try_inverse().unwrap() * world;
+        let x_b = relative_pose(&pa, &pb) * x_a;
+        assert!((x_b - x_b_expected).norm() < 1e-12);
+        assert!((rigid_inverse(&pa) * pa - Pose::identity()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn row_major_layout() {
+        let p = pose(Vector3::z(), std::f64::consts::FRAC_PI_2, Vector3::new(1.0, 2.0, 3.0));
+        let v = pose_3x4_row_major(&p);
+        assert!((v[1] + 1.0).abs() < 1e-12); // R[0][1] = -sin 90
+        assert_eq!([v[3], v[7], v[11]], [1.0, 2.0, 3.0]);
+    }
+}

@@ -1,0 +1,145 @@
+//! Ingest: find the frames of a ScanNet (SensReader export or raw `.sens`) or 3DMatch
+//! RGB-D download, decode and validate each one, and record the valid ones with their
+//! intrinsics and camera-to-world poses. Bad frames become reject rows; the run goes on.
+
+pub mod layout;
+pub mod load;
+pub mod sens;
+pub mod table;
+
+use crate::error::{Error, Result};
+use crate::geom::{Intrinsics, Pose};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+pub enum Dataset {
+    #[serde(rename = "3dmatch")]
+    ThreeDMatch,
+    #[serde(rename = "scannet")]
+    ScanNet,
+}
+
+impl Dataset {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Dataset::ThreeDMatch => "3dmatch",
+            Dataset::ScanNet => "scannet",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "3dmatch" => Some(Dataset::ThreeDMatch),
+            "scannet" => Some(Dataset::ScanNet),
+            _ => None,
+        }
+    }
+}
+
+/// Which layout(s) discovery may accept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum DatasetChoice {
+    #[default]
+    Auto,
+    #[value(name = "3dmatch")]
+    ThreeDMatch,
+    #[value(name = "scannet")]
+    ScanNet,
+}
+
+/// Where one frame's bytes live.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameSource {
+    Files { color: PathBuf, depth: PathBuf, pose: PathBuf },
+    /// A record inside a raw `.sens` file, starting at `offset`; `index` is its frame number.
+    Sens { file: PathBuf, offset: u64, index: u64 },
+}
+
+/// One valid frame: ids, sources, camera model and camera-to-world pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameRecord {
+    pub dataset: Dataset,
+    pub scene: String,
+    /// The sequence key: `<scene>_<seq-XX>` for 3DMatch, the scene id for ScanNet.
+    pub sequence: String,
+    pub frame_id: i64,
+    pub source: FrameSource,
+    pub color_k: Intrinsics,
+    pub depth_k: Intrinsics,
+    pub color_size: (u32, u32),
+    pub depth_size: (u32, u32),
+    /// Raw depth units per metre (1000 for millimetre PNGs).
+    pub depth_scale: f32,
+    pub pose: Pose,
+}
+
+/// A frame (or file, or scene) that was left out, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reject {
+    pub stage: String,
+    pub path: String,
+    pub frame: Option<i64>,
+    pub reason: String,
+}
+
+impl Reject {
+    pub fn new(stage: &str, path: &Path, frame: Option<i64>, reason: impl Into<String>) -> Self {
+        Reject { stage: stage.into(), path: path.display().to_string(), frame, reason: reason.into() }
+    }
+    /// A reject from an error: its path is the file the error names (else `fallback`).
+    pub fn from_error(stage: &str, fallback: &Path, frame: Option<i64>, e: &Error) -> Self {
+        Reject::new(stage, e.path().unwrap_or(fallback), frame, e.to_string())
+    }
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct IngestOptions {
+    pub dataset: DatasetChoice,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct IngestSummary {
+    pub data_root: PathBuf,
+    pub fingerprint: String,
+    pub scenes: usize,
+    pub frames: usize,
+    pub rejects: usize,
+    pub seconds: f64,
+    pub reused: bool,
+}
+
+pub const FRAMES_FILE: &str = "frames.parquet";
+pub const REJECTS_FILE: &str = "rejects.parquet";
+const SUMMARY_FILE: &str = "ingest.json";
+
+/// Runs ingest of `root` into `work`, or reuses an earlier result for the same inputs.
+pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSummary> {
+    let t0 = std::time::Instant::now();
+    if !root.is_dir() {
+        return Err(Error::io(root, std::io::Error::new(std::io::ErrorKind::NotFound, "data root is not a directory")));
+    }
+    let scenes = layout::discover(root, opts.dataset)?;
+    let fingerprint = layout::fingerprint(&scenes, opts)?;
+    let summary_path = work.join(SUMMARY_FILE);
+    if let Ok(prev) = crate::io::read_json::<IngestSummary>(&summary_path) {
+        if prev.fingerprint == fingerprint && work.join(FRAMES_FILE).is_file() && work.join(REJECTS_FILE).is_file() {
+            return Ok(IngestSummary { reused: true, ..prev });
+        }
+    }
+    let (mut frames, mut rejects) = load::validate_all(&scenes);
+    frames.sort_by(|a, b| (&a.scene, &a.sequence, a.frame_id).cmp(&(&b.scene, &b.sequence, b.frame_id)));
+    rejects.sort_by(|a, b| (&a.path, a.frame).cmp(&(&b.path, b.frame)));
+    table::write_frames(&work.join(FRAMES_FILE), &frames)?;
+    table::write_rejects(&work.join(REJECTS_FILE), &rejects)?;
+    let summary = IngestSummary {
+        data_root: root.to_owned(),
+        fingerprint,
+        scenes: scenes.len(),
+        frames: frames.len(),
+        rejects: rejects.len(),
+        seconds: t0.elapsed().as_secs_f64(),
+        reused: false,
+    };
+    // Written last: its presence with a matching fingerprint marks the tables complete.
+    crate::io::write_json_atomic(&summary_path, &summary)?;
+    Ok(summary)
+}

@@ -1,0 +1,148 @@
+//! Scene split lists: `TAG, scene` files (3DMatch's, synth's `splits.txt`, or a user's),
+//! ScanNet's one-scan-per-line benchmark lists, and ScanNet's `<split>/scans/` folders.
+
+use crate::error::{Error, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum Split {
+    Train,
+    Valid,
+    Test,
+}
+
+impl Split {
+    pub const ALL: [Split; 3] = [Split::Train, Split::Valid, Split::Test];
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Valid => "valid",
+            Split::Test => "test",
+        }
+    }
+    fn from_tag(tag: &str) -> Option<Self> {
+        match tag.to_ascii_uppercase().as_str() {
+            "TRAIN" => Some(Split::Train),
+            "VALID" | "VAL" => Some(Split::Valid),
+            "TEST" => Some(Split::Test),
+            _ => None,
+        }
+    }
+}
+
+/// ScanNet's official benchmark lists, embedded (manifests/README.md says what each is).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum ScanNetSplits {
+    /// UR&R's choice (1045/156/312 scans), hence the paper's.
+    #[default]
+    V1,
+    V2,
+}
+
+/// scene -> split, and where the assignment came from.
+#[derive(Clone, Debug, Default)]
+pub struct SplitMap {
+    pub scenes: BTreeMap<String, Split>,
+    pub source: String,
+}
+
+impl SplitMap {
+    pub fn get(&self, scene: &str) -> Option<Split> {
+        self.scenes.get(scene).copied()
+    }
+}
+
+/// Parses `TAG, scene` lines; blank lines and `#` comments are skipped.
+pub fn parse_tagged(path: &Path, text: &str) -> Result<SplitMap> {
+    let mut scenes = BTreeMap::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let parsed = line.split_once(',').and_then(|(tag, scene)| Some((Split::from_tag(tag.trim())?, scene.trim())));
+        match parsed {
+            Some((split, scene)) if !scene.is_empty() => {
+                scenes.insert(scene.to_owned(), split);
+            }
+            _ => {
+                return Err(Error::format(path, format!("line {}: expected `TRAIN|VALID|TEST, scene`, found `{line}`", n + 1)))
+            }
+        }
+    }
+    Ok(SplitMap { scenes, source: path.display().to_string() })
+}
+
+pub fn read_tagged(path: &Path) -> Result<SplitMap> {
+    parse_tagged(path, &crate::io::text::read_text(path)?)
+}
+
+pub fn three_dmatch_default() -> SplitMap {
+    let text = include_str!("../../manifests/3dmatch_splits.txt");
+    let mut m = parse_tagged(Path::new("manifests/3dmatch_splits.txt"), text).expect("embedded list is valid");
+    m.source = "embedded manifests/3dmatch_splits.txt".into();
+    m
+}
+
+pub fn scannet_default(which: ScanNetSplits) -> SplitMap {
+    let lists = match which {
+        ScanNetSplits::V1 => [
+            include_str!("../../manifests/scannetv1_train.txt"),
+            include_str!("../../manifests/scannetv1_val.txt"),
+            include_str!("../../manifests/scannetv1_test.txt"),
+        ],
+        ScanNetSplits::V2 => [
+            include_str!("../../manifests/scannetv2_train.txt"),
+            include_str!("../../manifests/scannetv2_val.txt"),
+            include_str!("../../manifests/scannetv2_test.txt"),
+        ],
+    };
+    let mut scenes = BTreeMap::new();
+    for (split, text) in Split::ALL.into_iter().zip(lists) {
+        for s in text.lines().map(str::trim).filter(|s| !s.is_empty()) {
+            scenes.insert(s.to_owned(), split);
+        }
+    }
+    SplitMap { scenes, source: format!("embedded ScanNet {which:?} benchmark lists") }
+}
+
+/// The split named by a `<split>/scans/<scene>` folder (the reference's ScanNet tree).
+pub fn folder_split(path: &Path) -> Option<Split> {
+    let comps: Vec<_> = path.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    comps.windows(2).find(|w| w[1] == "scans").and_then(|w| Split::from_tag(&w[0]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_lists_have_the_published_sizes() {
+        let m = three_dmatch_default();
+        let count = |s| m.scenes.values().filter(|&&v| v == s).count();
+        assert_eq!((count(Split::Train), count(Split::Valid), count(Split::Test)), (46, 8, 8));
+        assert_eq!(m.get("7-scenes-redkitchen"), Some(Split::Test));
+        assert_eq!(m.get("7-scenes-fire"), Some(Split::Valid));
+        for (which, sizes) in [(ScanNetSplits::V1, (1045, 156, 312)), (ScanNetSplits::V2, (1201, 312, 100))] {
+            let m = scannet_default(which);
+            let count = |s| m.scenes.values().filter(|&&v| v == s).count();
+            assert_eq!((count(Split::Train), count(Split::Valid), count(Split::Test)), sizes, "{which:?}");
+        }
+    }
+
+    #[test]
+    fn tagged_parsing_and_errors() {
+        let p = Path::new("s.txt");
+        let m = parse_tagged(p, "# comment\nTRAIN, a\n\n  valid ,b \nTEST,c\n").unwrap();
+        assert_eq!((m.get("a"), m.get("b"), m.get("c"), m.get("d")), (Some(Split::Train), Some(Split::Valid), Some(Split::Test), None));
+        let e = parse_tagged(p, "TRAIN, a\nBOGUS, b\n").unwrap_err().to_string();
+        assert!(e.contains("s.txt") && e.contains("line 2"), "{e}");
+    }
+
+    #[test]
+    fn folder_split_from_scannet_tree() {
+        assert_eq!(folder_split(Path::new("/d/valid/scans/scene0001_00")), Some(Split::Valid));
+        assert_eq!(folder_split(Path::new("/d/scene0001_00")), None);
+    }
+}

@@ -1,0 +1,57 @@
+//! `manifests/<split>.parquet` (schema in docs/FORMATS.md).
+
+use super::PairRecord;
+use crate::error::{Error, Result};
+use crate::geom::{pose_3x4_row_major, Pose};
+use crate::ingest::Dataset;
+use crate::io::parquet::{read_table, write_table, TableBuilder};
+use std::path::Path;
+
+pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
+    let batch = TableBuilder::new()
+        .i64("pair_id", pairs.iter().map(|p| p.pair_id as i64))
+        .str("dataset", pairs.iter().map(|p| p.dataset.as_str()))
+        .str("scene", pairs.iter().map(|p| p.scene.as_str()))
+        .str("sequence", pairs.iter().map(|p| p.sequence.as_str()))
+        .i64("frame0", pairs.iter().map(|p| p.frame0))
+        .i64("frame1", pairs.iter().map(|p| p.frame1))
+        .opt_i64("frame0_row", pairs.iter().map(|p| p.row0.map(|r| r as i64)))
+        .opt_i64("frame1_row", pairs.iter().map(|p| p.row1.map(|r| r as i64)))
+        .list_f64("gt_rt", pairs.iter().map(|p| pose_3x4_row_major(&p.gt)))
+        .finish()?;
+    write_table(path, &batch, 65536)
+}
+
+pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
+    use arrow::array::Array;
+    let t = read_table(path)?;
+    let (id, ds, scene, seq) = (t.i64("pair_id")?, t.str("dataset")?, t.str("scene")?, t.str("sequence")?);
+    let (f0, f1, r0, r1) = (t.i64("frame0")?, t.i64("frame1")?, t.i64("frame0_row")?, t.i64("frame1_row")?);
+    let gts = t.list_f64("gt_rt")?;
+    (0..t.num_rows())
+        .map(|i| {
+            let g = &gts[i];
+            if g.len() != 12 {
+                return Err(Error::format(path, format!("row {i}: gt_rt has {} values, expected 12", g.len())));
+            }
+            let mut gt = Pose::identity();
+            for r in 0..3 {
+                for c in 0..4 {
+                    gt[(r, c)] = g[r * 4 + c];
+                }
+            }
+            let row = |a: &arrow::array::Int64Array| (!a.is_null(i)).then(|| a.value(i) as usize);
+            Ok(PairRecord {
+                pair_id: id.value(i) as u64,
+                dataset: Dataset::parse(ds.value(i)).ok_or_else(|| Error::format(path, format!("row {i}: unknown dataset")))?,
+                scene: scene.value(i).to_owned(),
+                sequence: seq.value(i).to_owned(),
+                frame0: f0.value(i),
+                frame1: f1.value(i),
+                row0: row(r0),
+                row1: row(r1),
+                gt,
+            })
+        })
+        .collect()
+}
