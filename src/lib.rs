@@ -1,17 +1,19 @@
 //! mbf-pipe: an offline batch pipeline reproducing PointMBF (ICCV 2023).
 //! One module per stage; pure computation apart from I/O.
 
-//TMP pub mod bench;
+pub mod bench;
 pub mod depth;
 pub mod error;
+pub mod eval;
 pub mod geom;
 pub mod image;
 pub mod ingest;
 pub mod io;
 pub mod pairs;
-//TMP pub mod pipeline;
+pub mod pipeline;
 pub mod prep;
 pub mod progress;
+pub mod register;
 pub mod rng;
 pub mod shared;
 pub mod synth;

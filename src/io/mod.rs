@@ -1,6 +1,7 @@
 //! On-disk formats at the edges of the pipeline: atomic writes, Parquet tables, text files.
 
 pub mod parquet;
+pub mod tensors;
 pub mod text;
 
 use crate::error::{Error, Result};
@@ -47,7 +48,7 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_slice(&bytes).map_err(|e| Error::format(path, format!("bad JSON: {e}")))
 }
 
-fn tmp_path(path: &Path) -> PathBuf {
+pub(crate) fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(format!(".tmp-{}", std::process::id()));
     path.with_file_name(name)

@@ -3,9 +3,10 @@
 
 use crate::error::{Error, Result};
 use arrow::array::{
-    Array, ArrayRef, Float32Array, Float64Array, Float64Builder, Int32Array, Int64Array,
-    ListArray, ListBuilder, StringArray,
+    Array, ArrayRef, AsArray, Float32Array, Float64Array, Int32Array, Int64Array, ListBuilder, PrimitiveBuilder,
+    StringArray,
 };
+use arrow::datatypes::{ArrowPrimitiveType, Float32Type, Float64Type, Int32Type, UInt8Type};
 use arrow::array::RecordBatchReader;
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
@@ -52,13 +53,26 @@ impl TableBuilder {
     pub fn f32(self, name: &str, v: impl IntoIterator<Item = f32>) -> Self {
         self.push(name, false, Arc::new(Float32Array::from_iter_values(v)))
     }
-    pub fn list_f64<L: AsRef<[f64]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
-        let mut b = ListBuilder::new(Float64Builder::new());
+    /// A list<T> column: one variable-length list of primitives per row.
+    pub fn list<T: ArrowPrimitiveType, L: AsRef<[T::Native]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+        let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
         for row in v {
             b.values().append_slice(row.as_ref());
             b.append(true);
         }
         self.push(name, false, Arc::new(b.finish()))
+    }
+    pub fn list_f64<L: AsRef<[f64]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+        self.list::<Float64Type, L>(name, v)
+    }
+    pub fn list_f32<L: AsRef<[f32]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+        self.list::<Float32Type, L>(name, v)
+    }
+    pub fn list_i32<L: AsRef<[i32]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+        self.list::<Int32Type, L>(name, v)
+    }
+    pub fn list_u8<L: AsRef<[u8]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+        self.list::<UInt8Type, L>(name, v)
     }
 
     pub fn finish(self) -> Result<RecordBatch> {
@@ -71,18 +85,59 @@ fn pq_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Parquet { path: path.to_owned(), reason: e.to_string() }
 }
 
+fn props(row_group: usize) -> WriterProperties {
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")))
+        .set_max_row_group_row_count(Some(row_group.max(1)))
+        .build()
+}
+
 /// Writes one table (zstd, row groups of `row_group` rows) through a temporary file.
 pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result<()> {
-    crate::io::write_atomic(path, |f| {
-        let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")))
-            .set_max_row_group_row_count(Some(row_group.max(1)))
-            .build();
-        let mut w = ArrowWriter::try_new(f, batch.schema(), Some(props)).map_err(|e| pq_err(path, e))?;
-        w.write(batch).map_err(|e| pq_err(path, e))?;
-        w.close().map_err(|e| pq_err(path, e))?;
-        Ok(())
-    })
+    let mut w = StreamingWriter::create(path, batch.schema(), row_group)?;
+    w.write(batch)?;
+    w.finish()
+}
+
+/// A Parquet file written batch by batch (each `write` flushes a row group, so memory
+/// stays bounded), under a temporary name until `finish` renames it into place.
+pub struct StreamingWriter {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    w: Option<ArrowWriter<std::fs::File>>,
+}
+
+impl StreamingWriter {
+    pub fn create(path: &Path, schema: arrow::datatypes::SchemaRef, row_group: usize) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        let tmp = crate::io::tmp_path(path);
+        let f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let w = ArrowWriter::try_new(f, schema, Some(props(row_group))).map_err(|e| pq_err(path, e))?;
+        Ok(StreamingWriter { path: path.to_owned(), tmp, w: Some(w) })
+    }
+
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        let w = self.w.as_mut().expect("not finished");
+        w.write(batch).map_err(|e| pq_err(&self.path, e))?;
+        w.flush().map_err(|e| pq_err(&self.path, e))
+    }
+
+    pub fn finish(mut self) -> Result<()> {
+        let f = self.w.take().expect("not finished").into_inner().map_err(|e| pq_err(&self.path, e))?;
+        f.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
+    }
+}
+
+impl Drop for StreamingWriter {
+    fn drop(&mut self) {
+        if self.w.is_some() {
+            // Abandoned (an error on the way): the partial temporary is useless.
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 /// Reads a whole Parquet file into one batch, with typed, named column access.
@@ -129,18 +184,21 @@ impl Table {
     pub fn f64(&self, name: &str) -> Result<&Float64Array> {
         self.col(name, "float64")
     }
-    /// A list<float64> column as one Vec per row.
+    /// A list<T> column as one Vec per row.
+    pub fn list<T: ArrowPrimitiveType>(&self, name: &str) -> Result<Vec<Vec<T::Native>>> {
+        let c = self
+            .batch
+            .column_by_name(name)
+            .ok_or_else(|| pq_err(&self.path, format!("missing column `{name}`")))?;
+        let want = DataType::List(Arc::new(Field::new_list_field(T::DATA_TYPE, true)));
+        let l = c
+            .as_list_opt::<i32>()
+            .filter(|l| l.value_type() == T::DATA_TYPE)
+            .ok_or_else(|| pq_err(&self.path, format!("column `{name}` is {}, not {want}", c.data_type())))?;
+        Ok((0..l.len()).map(|i| l.value(i).as_primitive::<T>().values().to_vec()).collect())
+    }
     pub fn list_f64(&self, name: &str) -> Result<Vec<Vec<f64>>> {
-        let l: &ListArray = self.col(name, "list<float64>")?;
-        if !matches!(l.value_type(), DataType::Float64) {
-            return Err(pq_err(&self.path, format!("column `{name}` is not list<float64>")));
-        }
-        Ok((0..l.len())
-            .map(|i| {
-                let v = l.value(i);
-                v.as_any().downcast_ref::<Float64Array>().expect("checked").values().to_vec()
-            })
-            .collect())
+        self.list::<Float64Type>(name)
     }
 }
 
@@ -159,6 +217,7 @@ mod tests {
                 .i32("j", [3, 4])
                 .f64("x", [0.5, -1.25])
                 .list_f64("l", [vec![1.0, 2.0], vec![]])
+                .list_u8("u", [vec![7u8], vec![1, 2]])
                 .finish()
                 .unwrap()
         };
@@ -173,6 +232,8 @@ mod tests {
         assert!(r.i64("o").unwrap().is_null(0));
         assert_eq!(r.f64("x").unwrap().value(1), -1.25);
         assert_eq!(r.list_f64("l").unwrap(), vec![vec![1.0, 2.0], vec![]]);
+        assert_eq!(r.list::<UInt8Type>("u").unwrap(), vec![vec![7], vec![1, 2]]);
+        assert!(r.list::<Int32Type>("u").is_err());
         let err = r.i64("s").err().unwrap().to_string();
         assert!(err.contains("a.parquet") && err.contains("not int64"), "{err}");
     }

@@ -1,0 +1,240 @@
+//! The `mbf-pipe` command line: parses flags into configs and calls one library
+//! function per subcommand.
+
+use clap::{Parser, Subcommand};
+use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
+use mbf_pipe::pairs::{PairsOptions, ScanNetSplits, Split};
+use mbf_pipe::prep::{self, frame::IntrinsicsSource, run::PrepareOptions};
+use mbf_pipe::synth::{SynthConfig, SynthLayout};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "mbf-pipe", version, about = "PointMBF reproduction: RGB-D data -> shards -> model -> registration tables")]
+struct Cli {
+    /// Worker threads (default: all cores).
+    #[arg(long, global = true)]
+    jobs: Option<usize>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(clap::Args, Clone)]
+struct DataArgs {
+    /// Dataset root (3DMatch RGB-D, ScanNet export or raw .sens scenes).
+    data_root: PathBuf,
+    /// Work directory for tables, shards and manifests.
+    #[arg(long, default_value = "work")]
+    out: PathBuf,
+    /// Which layout to accept.
+    #[arg(long, value_enum, default_value_t = DatasetChoice::Auto)]
+    dataset: DatasetChoice,
+}
+
+#[derive(clap::Args, Clone)]
+struct PairsArgs {
+    /// A `TAG, scene` split file (TAG = TRAIN, VALID or TEST).
+    #[arg(long)]
+    split_file: Option<PathBuf>,
+    /// ScanNet benchmark lists used when no split file is given.
+    #[arg(long, value_enum, default_value_t = ScanNetSplits::V1)]
+    scannet_splits: ScanNetSplits,
+    /// Explicit pair list(s) in the SuperGlue ScanNet format, imported as extra manifests.
+    #[arg(long)]
+    pair_list: Vec<PathBuf>,
+}
+
+impl PairsArgs {
+    fn options(self, dataset: DatasetChoice) -> PairsOptions {
+        PairsOptions {
+            ingest: IngestOptions { dataset },
+            split_file: self.split_file,
+            scannet_splits: self.scannet_splits,
+            pair_lists: self.pair_list,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Render synthetic indoor RGB-D sequences with exact poses (the embedded default data).
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value_t = SynthLayout::ThreeDMatch)]
+        layout: SynthLayout,
+        #[arg(long, default_value_t = 3)]
+        scenes: usize,
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Depth image size WxH (colour follows the layout's camera).
+        #[arg(long, default_value = "640x480", value_parser = parse_size)]
+        size: (u32, u32),
+    },
+    /// Read and validate every frame; write frames.parquet and rejects.parquet.
+    Ingest {
+        #[command(flatten)]
+        data: DataArgs,
+    },
+    /// Write view-pair manifests (20 frames apart) per split; runs ingest first when needed.
+    Pairs {
+        #[command(flatten)]
+        data: DataArgs,
+        #[command(flatten)]
+        pairs: PairsArgs,
+    },
+    /// Multi-scale pyramids, KPConv point levels and index tables into Parquet shards
+    /// (runs ingest and pairs first when needed). Also `--verify` and `--merge-index`.
+    Prepare {
+        /// Dataset root (not needed with --verify or --merge-index).
+        data_root: Option<PathBuf>,
+        #[arg(long, default_value = "work")]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value_t = DatasetChoice::Auto)]
+        dataset: DatasetChoice,
+        #[command(flatten)]
+        pairs: PairsArgs,
+        /// Splits to prepare, comma-separated.
+        #[arg(long, value_enum, value_delimiter = ',', default_values_t = Split::ALL.to_vec())]
+        splits: Vec<Split>,
+        /// This runner's part I/N of the scenes (1-based), for cluster job arrays.
+        #[arg(long, default_value = "1/1", value_parser = parse_shard)]
+        shard: (usize, usize),
+        /// Image points kept per geometric point (training reads the first 16).
+        #[arg(long, default_value_t = 32)]
+        k_v2g: usize,
+        /// Frames per shard file.
+        #[arg(long, default_value_t = 256)]
+        frames_per_file: usize,
+        /// Camera model for back-projection: depth (default) or color (the reference's).
+        #[arg(long, value_enum, default_value_t = IntrinsicsSource::Depth)]
+        intrinsics: IntrinsicsSource,
+        /// Keep the reference's negative depths (raw depth beyond 8 m never refilled).
+        #[arg(long)]
+        keep_negative_depth: bool,
+        /// Check every shard against its marker and the index, then exit.
+        #[arg(long)]
+        verify: bool,
+        /// Join the per-runner results in WORK into shards/index.parquet, then exit.
+        #[arg(long, value_name = "WORK")]
+        merge_index: Option<PathBuf>,
+    },
+    /// Train PointMBF without labels through the differentiable renderer.
+    Train,
+    /// Register the pairs of a split and write a per-pair metrics table.
+    Eval,
+    /// The paper's tables beside measured rows, and plots.
+    Report,
+    /// Run a scheduled reproduction described by a pipelines/*.toml file.
+    Run {
+        config: PathBuf,
+    },
+    /// Every built stage on freshly synthesised data: synth, ingest, pairs (more as stages land).
+    Demo {
+        #[arg(long, default_value = "demo-work")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Throughput benchmarks (results belong in docs/BENCHMARKS.md).
+    Bench {
+        #[arg(value_enum, default_value_t = mbf_pipe::bench::Which::Ingest)]
+        which: mbf_pipe::bench::Which,
+        #[arg(long, default_value_t = 120)]
+        frames: usize,
+    },
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once('x').ok_or("expected WxH, e.g. 640x480")?;
+    let p = |v: &str| v.parse::<u32>().map_err(|e| format!("{v}: {e}"));
+    Ok((p(w)?, p(h)?))
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 2/8")?;
+    let p = |v: &str| v.parse::<usize>().map_err(|e| format!("{v}: {e}"));
+    let (i, n) = (p(i)?, p(n)?);
+    if i == 0 || i > n {
+        return Err(format!("need 1 <= I <= N, got {i}/{n}"));
+    }
+    Ok((i - 1, n))
+}
+
+fn not_built(stage: &str) -> anyhow::Result<()> {
+    anyhow::bail!("`{stage}` is not built yet in this version of mbf-pipe")
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(j) = cli.jobs {
+        rayon::ThreadPoolBuilder::new().num_threads(j).build_global()?;
+    }
+    match cli.cmd {
+        Cmd::Synth { out, layout, scenes, frames, seed, size } => {
+            let cfg = SynthConfig { layout, scenes, frames, seed, depth_size: size, ..SynthConfig::default() };
+            let s = mbf_pipe::synth::synthesize(&cfg, &out)?;
+            println!("synth: {} scenes, {} frames -> {}", s.scenes.len(), s.frames_written, s.out.display());
+        }
+        Cmd::Ingest { data } => {
+            let s = mbf_pipe::ingest::run(&data.data_root, &data.out, &IngestOptions { dataset: data.dataset })?;
+            println!("{}", mbf_pipe::pipeline::describe_ingest(&s, &data.out));
+        }
+        Cmd::Pairs { data, pairs } => {
+            let s = mbf_pipe::pairs::run(&data.data_root, &data.out, &pairs.options(data.dataset))?;
+            println!("{}", mbf_pipe::pipeline::describe_pairs(&s, &data.out));
+        }
+        Cmd::Prepare {
+            data_root,
+            out,
+            dataset,
+            pairs,
+            splits,
+            shard,
+            k_v2g,
+            frames_per_file,
+            intrinsics,
+            keep_negative_depth,
+            verify,
+            merge_index,
+        } => {
+            if let Some(work) = merge_index {
+                let n = prep::run::merge_index(&work)?;
+                println!("prepare: index of {n} frames -> {}", prep::run::shards_dir(&work).join(prep::run::INDEX_FILE).display());
+            } else if verify {
+                println!("{}", prep::run::verify(&out)?);
+            } else {
+                let root = data_root.ok_or_else(|| anyhow::anyhow!("prepare needs DATA_ROOT (or --verify / --merge-index)"))?;
+                let opts = PrepareOptions {
+                    pairs: pairs.options(dataset),
+                    splits,
+                    shard,
+                    frames_per_file,
+                    k_v2g,
+                    intrinsics,
+                    keep_negative_depth,
+                    ..PrepareOptions::default()
+                };
+                let s = prep::run::run(&root, &out, &opts)?;
+                println!("{}", mbf_pipe::pipeline::describe_prepare(&s, &out));
+            }
+        }
+        Cmd::Train => not_built("train")?,
+        Cmd::Eval => not_built("eval")?,
+        Cmd::Report => not_built("report")?,
+        Cmd::Run { config } => mbf_pipe::pipeline::run_config(&config)?,
+        Cmd::Demo { out, seed } => mbf_pipe::pipeline::demo(&out, seed)?,
+        Cmd::Bench { which, frames } => println!("{}", mbf_pipe::bench::run(which, frames)?),
+    }
+    Ok(())
+}

@@ -1,0 +1,135 @@
+//! Stages in order: `demo` on freshly synthesised data and `run` from a pipelines/*.toml
+//! file call the same library functions as the individual subcommands.
+
+use crate::error::{Error, Result};
+use crate::ingest::{DatasetChoice, IngestOptions, IngestSummary};
+use crate::pairs::{PairsOptions, PairsSummary, ScanNetSplits};
+use crate::synth::{SynthConfig, SynthLayout};
+use std::path::{Path, PathBuf};
+
+pub fn describe_ingest(s: &IngestSummary, work: &Path) -> String {
+    format!(
+        "ingest: {} scenes, {} valid frames, {} rejects{} -> {}",
+        s.scenes,
+        s.frames,
+        s.rejects,
+        if s.reused { " (reused: inputs unchanged)" } else { "" },
+        work.join(crate::ingest::FRAMES_FILE).display()
+    )
+}
+
+pub fn describe_pairs(s: &PairsSummary, work: &Path) -> String {
+    let counts: Vec<String> = s.counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    format!(
+        "pairs: {} (splits from {}), {} rejects in all -> {}",
+        counts.join(", "),
+        s.split_source,
+        s.rejects,
+        work.join("manifests").display()
+    )
+}
+
+pub fn describe_prepare(s: &crate::prep::run::PrepareSummary, work: &Path) -> String {
+    let limits: Vec<String> = s.settings.iter().map(|(k, c)| format!("{k} {:?}", c.limits)).collect();
+    format!(
+        "prepare: {} frames in {} files written, {} files already done, {} rejects, {:.1} frames/s; index {}; limits {} -> {}",
+        s.frames_written,
+        s.files_written,
+        s.files_skipped,
+        s.rejects,
+        s.frames_per_second,
+        if s.index_complete { "complete" } else { "waits for the other shards (--merge-index)" },
+        limits.join(", "),
+        crate::prep::run::shards_dir(work).display()
+    )
+}
+
+/// A scheduled reproduction run (see pipelines/README.md).
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Dataset root; relative paths are relative to the config file.
+    pub data_root: PathBuf,
+    pub work: PathBuf,
+    #[serde(default)]
+    pub dataset: DatasetChoice,
+    /// Stages to run in order: synth, ingest, pairs (later: prepare, train, eval, report).
+    pub stages: Vec<String>,
+    #[serde(default)]
+    pub synth: Option<SynthSection>,
+    #[serde(default)]
+    pub pairs: PairsSection,
+}
+
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SynthSection {
+    pub layout: SynthLayout,
+    pub scenes: usize,
+    pub frames: usize,
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairsSection {
+    pub split_file: Option<PathBuf>,
+    #[serde(default)]
+    pub scannet_splits: ScanNetSplits,
+    #[serde(default)]
+    pub pair_lists: Vec<PathBuf>,
+}
+
+pub fn load_config(path: &Path) -> Result<PipelineConfig> {
+    let text = crate::io::text::read_text(path)?;
+    let mut cfg: PipelineConfig = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let rel = |p: &Path| if p.is_absolute() { p.to_owned() } else { base.join(p) };
+    cfg.data_root = rel(&cfg.data_root);
+    cfg.work = rel(&cfg.work);
+    cfg.pairs.split_file = cfg.pairs.split_file.as_deref().map(rel);
+    cfg.pairs.pair_lists = cfg.pairs.pair_lists.iter().map(|p| rel(p)).collect();
+    Ok(cfg)
+}
+
+pub fn run_config(path: &Path) -> Result<()> {
+    let cfg = load_config(path)?;
+    let ingest = IngestOptions { dataset: cfg.dataset };
+    for stage in &cfg.stages {
+        match stage.as_str() {
+            "synth" => {
+                let s = cfg.synth.as_ref().ok_or_else(|| Error::format(path, "stage `synth` needs a [synth] section"))?;
+                let sc = SynthConfig { layout: s.layout, scenes: s.scenes, frames: s.frames, seed: s.seed, ..SynthConfig::default() };
+                let out = crate::synth::synthesize(&sc, &cfg.data_root)?;
+                println!("synth: {} scenes, {} frames -> {}", out.scenes.len(), out.frames_written, out.out.display());
+            }
+            "ingest" => println!("{}", describe_ingest(&crate::ingest::run(&cfg.data_root, &cfg.work, &ingest)?, &cfg.work)),
+            "pairs" => {
+                let opts = PairsOptions {
+                    ingest: ingest.clone(),
+                    split_file: cfg.pairs.split_file.clone(),
+                    scannet_splits: cfg.pairs.scannet_splits,
+                    pair_lists: cfg.pairs.pair_lists.clone(),
+                };
+                println!("{}", describe_pairs(&crate::pairs::run(&cfg.data_root, &cfg.work, &opts)?, &cfg.work));
+            }
+            other => return Err(Error::format(path, format!("stage `{other}` is unknown or not built yet"))),
+        }
+    }
+    Ok(())
+}
+
+/// Every built stage on freshly synthesised data, printing what each produced.
+pub fn demo(out: &Path, seed: u64) -> Result<()> {
+    let data = out.join("data");
+    let work = out.join("work");
+    let sc = SynthConfig { seed, ..SynthConfig::default() };
+    let s = crate::synth::synthesize(&sc, &data)?;
+    println!("synth: {} scenes x {} frames ({:?} layout) -> {}", s.scenes.len(), sc.frames, sc.layout, data.display());
+    let i = crate::ingest::run(&data, &work, &IngestOptions::default())?;
+    println!("{}", describe_ingest(&i, &work));
+    let p = crate::pairs::run(&data, &work, &PairsOptions::default())?;
+    println!("{}", describe_pairs(&p, &work));
+    println!("demo: stages not built yet in this version: prepare, train, eval, report");
+    Ok(())
+}

@@ -1,0 +1,196 @@
+//! One frame's network inputs, computed once (pure: from a decoded frame to a
+//! [`PreparedFrame`]): 128x128 RGB and completed depth, K, the image point pyramid,
+//! the geometric point levels and every neighbour / cross-modal index table.
+
+use super::neighbors::{build_tree, knn_within, radius_table, IndexTable};
+use super::{grid, pyramid, resize};
+use crate::depth::{complete_depth, CompletionConfig};
+use crate::geom::{Intrinsics, Pose};
+use crate::ingest::load::LoadedFrame;
+use crate::ingest::{Dataset, FrameRecord};
+
+pub const LEVELS: usize = 3;
+
+/// Which camera model back-projects the 128x128 depth.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum IntrinsicsSource {
+    /// The depth camera's K, adjusted for the depth crop (right for ScanNet, whose
+    /// colour and depth cameras differ; identical to `color` on 3DMatch).
+    #[default]
+    Depth,
+    /// The reference: the colour K adjusted with the colour image size, for both.
+    Color,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PrepConfig {
+    pub size: usize,
+    /// KPConv level radii r_l (conv, pooling, p2i, i2p); up-sampling searches 2 r_l.
+    pub radii: [f32; LEVELS],
+    /// Grid cells for L0->L1 and L1->L2.
+    pub grid_dl: [f32; LEVELS - 1],
+    /// ScanNet's Open3D voxelisation of the level-0 cloud (0.025 m); None for 3DMatch.
+    pub voxel: Option<f64>,
+    /// Conv / pooling neighbour limits per level.
+    pub limits: [usize; LEVELS],
+    /// Image points kept per geometric point (V2G); training reads the first 16.
+    pub k_v2g: usize,
+    pub intrinsics: IntrinsicsSource,
+    /// Keep the reference's negative depths (raw > max_depth never refilled); else 0.
+    pub keep_negative_depth: bool,
+}
+
+impl PrepConfig {
+    /// The reference's test-time settings for a dataset.
+    pub fn for_dataset(dataset: Dataset) -> Self {
+        let (voxel, limits) = match dataset {
+            Dataset::ScanNet => (Some(0.025), [30, 30, 35]),
+            Dataset::ThreeDMatch => (None, [37, 18, 22]),
+        };
+        PrepConfig {
+            size: 128,
+            radii: [0.0625, 0.125, 0.25],
+            grid_dl: [0.05, 0.10],
+            voxel,
+            limits,
+            k_v2g: 32,
+            intrinsics: IntrinsicsSource::Depth,
+            keep_negative_depth: false,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PreparedFrame {
+    pub dataset: Dataset,
+    pub scene: String,
+    pub sequence: String,
+    pub frame_id: i64,
+    /// size x size x 3, row-major HWC.
+    pub rgb: Vec<u8>,
+    /// size x size metres, 0 = hole.
+    pub depth: Vec<f32>,
+    pub k: Intrinsics,
+    pub pose: Pose,
+    /// Image point maps at size, size/2, size/4 (holes = 0,0,0).
+    pub img_pts: Vec<Vec<[f32; 3]>>,
+    /// Geometric levels 0..3.
+    pub pts: Vec<Vec<[f32; 3]>>,
+    /// conv[l]: level l -> level l within r_l.
+    pub conv: Vec<IndexTable>,
+    /// pool[l]: level l+1 queries -> level l supports within r_l.
+    pub pool: Vec<IndexTable>,
+    /// up[l]: level l queries -> nearest level l+1 point within 2 r_l (the only column
+    /// the network reads of the reference's table).
+    pub up: Vec<IndexTable>,
+    /// p2i[l]: image points of scale l -> nearest level-l point within r_l (G2V, and at
+    /// l = 0 also the final fusion's table: same radius, same rule).
+    pub p2i: Vec<IndexTable>,
+    /// i2p[l]: level-l points -> up to k_v2g nearest image points of scale l within r_l.
+    pub i2p: Vec<IndexTable>,
+    /// Untruncated conv-neighbour counts per level (for limit calibration; not stored).
+    pub conv_counts: Vec<Vec<u32>>,
+}
+
+/// Completed depth at the native size (negative values cleared unless asked to keep).
+pub fn completed_depth(frame: &LoadedFrame, cfg: &PrepConfig) -> crate::image::DepthMap {
+    let mut d = complete_depth(&frame.depth, &CompletionConfig::default());
+    if !cfg.keep_negative_depth {
+        d.data.iter_mut().filter(|v| **v < 0.0).for_each(|v| *v = 0.0);
+    }
+    d
+}
+
+pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> PreparedFrame {
+    let size = cfg.size;
+    let rgb = resize::resize_rgb(&frame.rgb, size as u32).into_raw();
+    let depth = resize::crop_resize_depth(&completed_depth(frame, cfg), size);
+    let k = match cfg.intrinsics {
+        IntrinsicsSource::Depth => resize::adjust_intrinsics(&rec.depth_k, rec.depth_size.0, rec.depth_size.1, size as u32),
+        IntrinsicsSource::Color => resize::adjust_intrinsics(&rec.color_k, rec.color_size.0, rec.color_size.1, size as u32),
+    };
+    let img_pts = pyramid::point_pyramid(&depth, &k, LEVELS);
+    let mut level0 = pyramid::filter_holes(&img_pts[0]);
+    if let Some(v) = cfg.voxel {
+        level0 = grid::voxel_downsample(&level0, v);
+    }
+    let mut pts = vec![level0];
+    for dl in cfg.grid_dl {
+        let next = grid::grid_subsample(pts.last().expect("level 0 exists"), dl);
+        pts.push(next);
+    }
+    let trees: Vec<_> = pts.iter().map(|p| build_tree(p)).collect();
+    let img_trees: Vec<_> = img_pts.iter().map(|p| build_tree(p)).collect();
+    let mut conv = Vec::new();
+    let mut conv_counts = Vec::new();
+    let (mut pool, mut up, mut p2i, mut i2p) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for l in 0..LEVELS {
+        let r = cfg.radii[l];
+        let (t, c) = radius_table(&pts[l], &trees[l], &pts[l], r, cfg.limits[l]);
+        conv.push(t);
+        conv_counts.push(c);
+        if l + 1 < LEVELS {
+            pool.push(radius_table(&pts[l], &trees[l], &pts[l + 1], r, cfg.limits[l]).0);
+            up.push(knn_within(&pts[l + 1], &trees[l + 1], &pts[l], 2.0 * r, 1));
+        }
+        p2i.push(knn_within(&pts[l], &trees[l], &img_pts[l], r, 1));
+        i2p.push(knn_within(&img_pts[l], &img_trees[l], &pts[l], r, cfg.k_v2g));
+    }
+    PreparedFrame {
+        dataset: rec.dataset,
+        scene: rec.scene.clone(),
+        sequence: rec.sequence.clone(),
+        frame_id: rec.frame_id,
+        rgb,
+        depth: depth.data,
+        k,
+        pose: rec.pose,
+        img_pts,
+        pts,
+        conv,
+        pool,
+        up,
+        p2i,
+        i2p,
+        conv_counts,
+    }
+}
+
+/// The reference's limit calibration: per level, the smallest count whose cumulative
+/// histogram reaches 80 % of the neighbourhoods seen (histogram capped at 905 bins, from
+/// its deform_radius 5: ceil(4/3·π·6³)).
+pub fn calibrate_limits(counts: &[Vec<u32>]) -> Vec<usize> {
+    const HIST: usize = 905;
+    counts
+        .iter()
+        .map(|c| {
+            let mut hist = vec![0u64; HIST];
+            for &n in c {
+                if (n as usize) < HIST {
+                    hist[n as usize] += 1;
+                }
+            }
+            let total: u64 = hist.iter().sum();
+            let mut cum = 0u64;
+            hist.iter()
+                .take_while(|&&h| {
+                    cum += h;
+                    (cum as f64) < 0.8 * total as f64
+                })
+                .count()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calibration_is_the_80th_percentile_bin() {
+        // Counts 1..=10 once each: cumsum reaches 8 = 0.8*10 at count 8, so 8 bins
+        // (0..=7) lie strictly below: limit 8.
+        let c: Vec<u32> = (1..=10).collect();
+        assert_eq!(calibrate_limits(&[c.clone(), vec![5; 100]]), vec![8, 5]);
+    }
+}

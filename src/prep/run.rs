@@ -1,0 +1,374 @@
+//! `mbf-pipe prepare`: every frame used by a pair, prepared once into Parquet shards.
+//!
+//! Work is cut into units independent of the cluster layout — (split, scene, chunk of
+//! `frames_per_file` frames) — numbered `<split>-NNNNN` in sorted order, and runner I of
+//! N takes the scenes whose sorted position is I mod N. So any N writes the same files.
+//! A unit's file is written under a temporary name, renamed when complete, and then
+//! gets a `.done` marker (frames, size, hash, settings): a rerun skips units with a
+//! valid marker and redoes the rest. The index is built from the markers.
+
+use super::frame::{calibrate_limits, prepare_frame, IntrinsicsSource, PrepConfig, LEVELS};
+use super::shard;
+use crate::error::{Error, Result};
+use crate::ingest::{self, load, Dataset, FrameRecord, Reject};
+use crate::io::parquet::{read_table, write_table, StreamingWriter, TableBuilder};
+use crate::pairs::{self, PairsOptions, Split};
+use rayon::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PrepareOptions {
+    pub pairs: PairsOptions,
+    pub splits: Vec<Split>,
+    /// (I, N): this runner's part, 0-based.
+    pub shard: (usize, usize),
+    pub frames_per_file: usize,
+    pub row_group: usize,
+    pub k_v2g: usize,
+    pub intrinsics: IntrinsicsSource,
+    pub keep_negative_depth: bool,
+}
+
+impl Default for PrepareOptions {
+    fn default() -> Self {
+        PrepareOptions {
+            pairs: PairsOptions::default(),
+            splits: Split::ALL.to_vec(),
+            shard: (0, 1),
+            frames_per_file: 256,
+            row_group: 8,
+            k_v2g: 32,
+            intrinsics: IntrinsicsSource::Depth,
+            keep_negative_depth: false,
+        }
+    }
+}
+
+pub fn shards_dir(work: &Path) -> PathBuf {
+    work.join("shards")
+}
+pub const INDEX_FILE: &str = "index.parquet";
+const PLAN_FILE: &str = "plan.json";
+
+/// One output file's worth of frames.
+#[derive(Clone, Debug)]
+struct Unit {
+    split: Split,
+    file: String,
+    scene_pos: usize,
+    rows: Vec<usize>,
+}
+
+/// What a completed unit's marker records.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Marker {
+    pub file: String,
+    pub split: Split,
+    pub bytes: u64,
+    pub fnv64: String,
+    pub settings: String,
+    /// (scene, frame_id) per row, in row order.
+    pub frames: Vec<(String, i64)>,
+    pub rejects: Vec<(String, i64, String)>,
+}
+
+fn fnv64(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+fn marker_path(dir: &Path, file: &str) -> PathBuf {
+    dir.join(format!("{file}.done"))
+}
+
+/// A marker whose file still has the recorded size and hash.
+fn valid_marker(dir: &Path, file: &str, settings: &str) -> Option<Marker> {
+    let m: Marker = crate::io::read_json(&marker_path(dir, file)).ok()?;
+    let bytes = std::fs::read(dir.join(file)).ok()?;
+    (m.settings == settings && m.bytes == bytes.len() as u64 && m.fnv64 == fnv64(&bytes)).then_some(m)
+}
+
+fn units(frames: &[FrameRecord], used: &BTreeMap<Split, BTreeSet<usize>>, per_file: usize) -> Vec<Unit> {
+    let scenes: BTreeSet<&str> = used.values().flatten().map(|&r| frames[r].scene.as_str()).collect();
+    let scene_pos: BTreeMap<&str, usize> = scenes.iter().enumerate().map(|(i, s)| (*s, i)).collect();
+    let mut out = Vec::new();
+    for (&split, rows) in used {
+        let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+        for &r in rows {
+            by_scene.entry(frames[r].scene.as_str()).or_default().push(r);
+        }
+        let mut n = 0;
+        for (scene, rows) in by_scene {
+            for chunk in rows.chunks(per_file.max(1)) {
+                out.push(Unit {
+                    split,
+                    file: format!("{}-{n:05}.parquet", split.as_str()),
+                    scene_pos: scene_pos[scene],
+                    rows: chunk.to_vec(),
+                });
+                n += 1;
+            }
+        }
+    }
+    out
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PrepareSummary {
+    pub version: String,
+    pub data_root: PathBuf,
+    pub shard: (usize, usize),
+    pub settings: BTreeMap<String, PrepConfig>,
+    pub files_total: usize,
+    pub files_written: usize,
+    pub files_skipped: usize,
+    pub frames_written: usize,
+    pub rejects: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+    pub index_complete: bool,
+}
+
+/// The per-(split, dataset) settings: test limits are the reference's constants; train
+/// and valid use limits calibrated on the first training pair (or the test constants
+/// when there is no training data).
+fn settings_for(
+    frames: &[FrameRecord],
+    first_train: Option<&pairs::PairRecord>,
+    opts: &PrepareOptions,
+) -> Result<BTreeMap<(Split, Dataset), PrepConfig>> {
+    let base = |d: Dataset| PrepConfig {
+        k_v2g: opts.k_v2g,
+        intrinsics: opts.intrinsics,
+        keep_negative_depth: opts.keep_negative_depth,
+        ..PrepConfig::for_dataset(d)
+    };
+    let calibrated = match first_train.and_then(|p| Some((p.row0?, p.row1?))) {
+        Some((a, b)) => {
+            let d = frames[a].dataset;
+            let mut cfg = base(d);
+            cfg.limits = [usize::MAX; LEVELS];
+            let mut counts = vec![Vec::new(); LEVELS];
+            for r in [a, b] {
+                let f = prepare_frame(&frames[r], &load::load_frame(&frames[r])?, &cfg);
+                for (l, c) in f.conv_counts.into_iter().enumerate() {
+                    counts[l].extend(c);
+                }
+            }
+            let lim = calibrate_limits(&counts);
+            Some((d, [lim[0], lim[1], lim[2]]))
+        }
+        None => None,
+    };
+    let mut out = BTreeMap::new();
+    for split in Split::ALL {
+        for d in frames.iter().map(|f| f.dataset).collect::<BTreeSet<_>>() {
+            let mut cfg = base(d);
+            if split != Split::Test {
+                if let Some((_, lim)) = calibrated.filter(|(cd, _)| *cd == d) {
+                    cfg.limits = lim;
+                }
+            }
+            out.insert((split, d), cfg);
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSummary> {
+    let t0 = std::time::Instant::now();
+    let (me, n) = opts.shard;
+    if n == 0 || me >= n {
+        return Err(Error::Invalid(format!("--shard {}/{}: need 1 <= I <= N", me + 1, n)));
+    }
+    pairs::run(root, work, &opts.pairs)?;
+    let frames = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
+    let mut used: BTreeMap<Split, BTreeSet<usize>> = BTreeMap::new();
+    let mut first_train = None;
+    for &split in &opts.splits {
+        let ps = pairs::read_manifest(work, split.as_str())?;
+        if split == Split::Train {
+            first_train = ps.first().cloned();
+        }
+        let e = used.entry(split).or_default();
+        e.extend(ps.iter().flat_map(|p| [p.row0, p.row1]).flatten());
+    }
+    if first_train.is_none() && !opts.splits.contains(&Split::Train) {
+        first_train = pairs::read_manifest(work, Split::Train.as_str())?.first().cloned();
+    }
+    let settings = settings_for(&frames, first_train.as_ref(), opts)?;
+    let settings_key = |s: Split, d: Dataset| serde_json::to_string(&settings[&(s, d)]).expect("serialisable");
+    let all = units(&frames, &used, opts.frames_per_file);
+    let mine: Vec<&Unit> = all.iter().filter(|u| u.scene_pos % n == me).collect();
+    let dir = shards_dir(work);
+    // Every runner computes the same plan; the index merge checks it is complete.
+    let plan: Vec<&str> = all.iter().map(|u| u.file.as_str()).collect();
+    crate::io::write_json_atomic(&dir.join(PLAN_FILE), &plan)?;
+    let todo: Vec<&&Unit> = mine
+        .iter()
+        .filter(|u| valid_marker(&dir, &u.file, &settings_key(u.split, frames[u.rows[0]].dataset)).is_none())
+        .collect();
+    let progress = crate::progress::bar(todo.iter().map(|u| u.rows.len() as u64).sum(), "prepare");
+    let mut frames_written = 0;
+    let mut rejects = 0;
+    for u in &todo {
+        let settings_str = settings_key(u.split, frames[u.rows[0]].dataset);
+        let cfg = &settings[&(u.split, frames[u.rows[0]].dataset)];
+        let m = write_unit(&dir, u, &frames, cfg, settings_str, opts.row_group, &progress)?;
+        frames_written += m.frames.len();
+        rejects += m.rejects.len();
+    }
+    progress.finish_and_clear();
+    let index_complete = merge_index(work).is_ok();
+    let secs = t0.elapsed().as_secs_f64();
+    let summary = PrepareSummary {
+        version: env!("CARGO_PKG_VERSION").into(),
+        data_root: root.to_owned(),
+        shard: opts.shard,
+        settings: settings.iter().map(|((s, d), c)| (format!("{}/{}", s.as_str(), d.as_str()), c.clone())).collect(),
+        files_total: all.len(),
+        files_written: todo.len(),
+        files_skipped: mine.len() - todo.len(),
+        frames_written,
+        rejects,
+        seconds: secs,
+        frames_per_second: frames_written as f64 / secs.max(1e-9),
+        index_complete,
+    };
+    let name = if n == 1 { "prepare.json".to_owned() } else { format!("prepare-{:05}-of-{n:05}.json", me + 1) };
+    crate::io::write_json_atomic(&work.join(name), &summary)?;
+    Ok(summary)
+}
+
+fn write_unit(
+    dir: &Path,
+    u: &Unit,
+    frames: &[FrameRecord],
+    cfg: &PrepConfig,
+    settings: String,
+    row_group: usize,
+    progress: &indicatif::ProgressBar,
+) -> Result<Marker> {
+    let path = dir.join(&u.file);
+    let mut writer: Option<StreamingWriter> = None;
+    let mut done = Vec::new();
+    let mut rejects = Vec::new();
+    for chunk in u.rows.chunks(row_group.max(1)) {
+        let results: Vec<_> = chunk
+            .par_iter()
+            .map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg)))
+            .collect();
+        let mut ok = Vec::new();
+        for (&r, res) in chunk.iter().zip(results) {
+            progress.inc(1);
+            match res {
+                Ok(p) => ok.push(p),
+                Err(e) => rejects.push((frames[r].scene.clone(), frames[r].frame_id, e.to_string())),
+            }
+        }
+        if ok.is_empty() {
+            continue;
+        }
+        let batch = shard::to_batch(&ok)?;
+        if writer.is_none() {
+            writer = Some(StreamingWriter::create(&path, batch.schema(), row_group)?);
+        }
+        writer.as_mut().expect("created").write(&batch)?;
+        done.extend(ok.into_iter().map(|p| (p.scene, p.frame_id)));
+    }
+    match writer {
+        Some(w) => w.finish()?,
+        // Every frame failed: an empty table keeps the unit accounted for.
+        None => write_table(&path, &shard::to_batch(&[])?, row_group)?,
+    }
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let m = Marker {
+        file: u.file.clone(),
+        split: u.split,
+        bytes: bytes.len() as u64,
+        fnv64: fnv64(&bytes),
+        settings,
+        frames: done,
+        rejects,
+    };
+    crate::io::write_json_atomic(&marker_path(dir, &u.file), &m)?;
+    Ok(m)
+}
+
+/// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from every valid marker.
+/// Fails, writing nothing, while some unit of the plan has no marker yet.
+pub fn merge_index(work: &Path) -> Result<usize> {
+    let dir = shards_dir(work);
+    let mut markers: Vec<Marker> = Vec::new();
+    for e in std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))? {
+        let p = e.map_err(|e| Error::io(&dir, e))?.path();
+        if p.extension().is_some_and(|x| x == "done") {
+            markers.push(crate::io::read_json(&p)?);
+        }
+    }
+    markers.sort_by(|a, b| a.file.cmp(&b.file));
+    let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;
+    let have: BTreeSet<&str> = markers.iter().map(|m| m.file.as_str()).collect();
+    let missing: Vec<&String> = plan.iter().filter(|f| !have.contains(f.as_str())).collect();
+    if !missing.is_empty() {
+        return Err(Error::format(&dir, format!("{} of {} shard files not finished yet (first: {})", missing.len(), plan.len(), missing[0])));
+    }
+    let rows: Vec<(&Marker, usize, &(String, i64))> =
+        markers.iter().flat_map(|m| m.frames.iter().enumerate().map(move |(i, f)| (m, i, f))).collect();
+    let batch = TableBuilder::new()
+        .str("split", rows.iter().map(|r| r.0.split.as_str()))
+        .str("scene", rows.iter().map(|r| r.2 .0.as_str()))
+        .i64("frame_id", rows.iter().map(|r| r.2 .1))
+        .str("file", rows.iter().map(|r| r.0.file.as_str()))
+        .i64("row", rows.iter().map(|r| r.1 as i64))
+        .finish()?;
+    write_table(&dir.join(INDEX_FILE), &batch, 1 << 20)?;
+    let rejects: Vec<Reject> = markers
+        .iter()
+        .flat_map(|m| m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())))
+        .collect();
+    ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
+    Ok(rows.len())
+}
+
+/// Checks every shard file against its marker and every index row against its file.
+pub fn verify(work: &Path) -> Result<String> {
+    let dir = shards_dir(work);
+    let index = read_table(&dir.join(INDEX_FILE))?;
+    let (files, rows, scenes, ids) = (index.str("file")?, index.i64("row")?, index.str("scene")?, index.i64("frame_id")?);
+    let mut by_file: BTreeMap<&str, Vec<(usize, &str, i64)>> = BTreeMap::new();
+    for i in 0..index.num_rows() {
+        by_file.entry(files.value(i)).or_default().push((rows.value(i) as usize, scenes.value(i), ids.value(i)));
+    }
+    let mut problems = Vec::new();
+    for (file, entries) in &by_file {
+        let m: Marker = match crate::io::read_json(&marker_path(&dir, file)) {
+            Ok(m) => m,
+            Err(e) => {
+                problems.push(e.to_string());
+                continue;
+            }
+        };
+        if valid_marker(&dir, file, &m.settings).is_none() {
+            problems.push(format!("{}: size or hash differs from its marker", dir.join(file).display()));
+            continue;
+        }
+        let t = read_table(&dir.join(file))?;
+        let (sc, id) = (t.str("scene")?, t.i64("frame_id")?);
+        for &(row, scene, fid) in entries {
+            if row >= t.num_rows() || sc.value(row) != scene || id.value(row) != fid {
+                problems.push(format!("{}: row {row} is not {scene}/{fid}", dir.join(file).display()));
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(format!("verify: {} files, {} frames: all consistent", by_file.len(), index.num_rows()))
+    } else {
+        Err(Error::format(&dir, format!("{} problems:\n  {}", problems.len(), problems.join("\n  "))))
+    }
+}
