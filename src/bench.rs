@@ -10,18 +10,110 @@ use std::time::Instant;
 pub enum Which {
     /// Decode + validate + depth completion of 640x480 frames, all cores.
     Ingest,
+    /// The whole prepare stage on 640x480 frames (all cores), and its steps on one thread.
+    Prepare,
 }
 
 pub fn run(which: Which, frames: usize) -> Result<String> {
     match which {
         Which::Ingest => bench_ingest(frames),
+        Which::Prepare => bench_prepare(frames),
     }
 }
 
-fn bench_ingest(frames: usize) -> Result<String> {
+fn synth_scene(frames: usize) -> Result<std::path::PathBuf> {
     let dir = std::env::temp_dir().join(format!("mbf-bench-{}", std::process::id()));
     let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 1, frames, seed: 1, ..SynthConfig::default() };
     crate::synth::synthesize(&cfg, &dir)?;
+    Ok(dir)
+}
+
+fn bench_prepare(frames: usize) -> Result<String> {
+    use crate::prep::{frame, grid, neighbors, pyramid, resize};
+    let dir = synth_scene(frames)?;
+    let work = dir.join("work");
+    let split = dir.join("split.txt");
+    crate::io::write_bytes_atomic(&split, b"TRAIN, scene0000_00\n")?;
+    let opts = crate::prep::run::PrepareOptions {
+        pairs: crate::pairs::PairsOptions { split_file: Some(split), ..Default::default() },
+        splits: vec![crate::pairs::Split::Train],
+        ..Default::default()
+    };
+    crate::pairs::run(&dir, &work, &opts.pairs)?;
+    let t = Instant::now();
+    let s = crate::prep::run::run(&dir, &work, &opts)?;
+    let whole = s.frames_written as f64 / t.elapsed().as_secs_f64();
+    // One frame's steps on one thread.
+    let recs = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
+    let cfg = frame::PrepConfig::for_dataset(recs[0].dataset);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+    let steps = pool.install(|| -> Result<Vec<(&str, f64)>> {
+        let mut out = Vec::new();
+        let mut time = |name, f: &mut dyn FnMut()| {
+            let t = Instant::now();
+            f();
+            out.push((name, t.elapsed().as_secs_f64() * 1e3));
+        };
+        let mut loaded = None;
+        time("decode colour + depth", &mut || loaded = Some(load::load_frame(&recs[0])));
+        let loaded = loaded.expect("ran")?;
+        let mut depth = None;
+        time("depth completion 640x480", &mut || depth = Some(frame::completed_depth(&loaded, &cfg)));
+        let mut d128 = None;
+        time("resize rgb + depth", &mut || {
+            std::hint::black_box(resize::resize_rgb(&loaded.rgb, 128));
+            d128 = Some(resize::crop_resize_depth(depth.as_ref().expect("ran"), 128));
+        });
+        let d128 = d128.expect("ran");
+        let k = resize::adjust_intrinsics(&recs[0].depth_k, 640, 480, 128);
+        let mut img = Vec::new();
+        time("pyramid", &mut || img = pyramid::point_pyramid(&d128, &k, 3));
+        let mut pts = Vec::new();
+        time("grid subsampling", &mut || {
+            pts = vec![pyramid::filter_holes(&img[0])];
+            for dl in cfg.grid_dl {
+                let n = grid::grid_subsample(pts.last().expect("level"), dl);
+                pts.push(n);
+            }
+        });
+        time("conv + pool tables", &mut || {
+            for l in 0..3 {
+                std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l], cfg.radii[l], cfg.limits[l]));
+                if l < 2 {
+                    std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l + 1], cfg.radii[l], cfg.limits[l]));
+                }
+            }
+        });
+        time("up + p2i + i2p tables", &mut || {
+            for l in 0..3 {
+                if l < 2 {
+                    std::hint::black_box(neighbors::knn_within(&pts[l + 1], &pts[l], 2.0 * cfg.radii[l], 1));
+                }
+                std::hint::black_box(neighbors::knn_within(&pts[l], &img[l], cfg.radii[l], 1));
+                std::hint::black_box(neighbors::knn_within(&img[l], &pts[l], cfg.radii[l], cfg.k_v2g));
+            }
+        });
+        time("prepare_frame (all steps, no I/O)", &mut || {
+            std::hint::black_box(frame::prepare_frame(&recs[0], &loaded, &cfg));
+        });
+        Ok(out)
+    })?;
+    std::fs::remove_dir_all(&dir).ok();
+    let mut text = format!(
+        "bench prepare: {} frames 640x480 -> shards, {} threads: {:.1} frames/s (train limits {:?})\n  one frame, one thread:",
+        s.frames_written,
+        rayon::current_num_threads(),
+        whole,
+        s.settings.get("train/3dmatch").map(|c| c.limits)
+    );
+    for (name, ms) in steps {
+        text.push_str(&format!("\n    {name:<36} {ms:8.2} ms"));
+    }
+    Ok(text)
+}
+
+fn bench_ingest(frames: usize) -> Result<String> {
+    let dir = synth_scene(frames)?;
     let scenes = ingest::layout::discover(&dir, ingest::DatasetChoice::Auto)?;
     let t = Instant::now();
     let (recs, rejects) = load::validate_all(&scenes);

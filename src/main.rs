@@ -107,6 +107,9 @@ enum Cmd {
         /// Frames per shard file.
         #[arg(long, default_value_t = 256)]
         frames_per_file: usize,
+        /// Network input size in pixels (the reference's img_dim).
+        #[arg(long, default_value_t = 128)]
+        size: usize,
         /// Camera model for back-projection: depth (default) or color (the reference's).
         #[arg(long, value_enum, default_value_t = IntrinsicsSource::Depth)]
         intrinsics: IntrinsicsSource,
@@ -203,6 +206,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             shard,
             k_v2g,
             frames_per_file,
+            size,
             intrinsics,
             keep_negative_depth,
             verify,
@@ -220,6 +224,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     splits,
                     shard,
                     frames_per_file,
+                    size,
                     k_v2g,
                     intrinsics,
                     keep_negative_depth,

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::ingest::{DatasetChoice, IngestOptions, IngestSummary};
 use crate::pairs::{PairsOptions, PairsSummary, ScanNetSplits};
+use crate::prep::run::PrepareOptions;
 use crate::synth::{SynthConfig, SynthLayout};
 use std::path::{Path, PathBuf};
 
@@ -53,12 +54,30 @@ pub struct PipelineConfig {
     pub work: PathBuf,
     #[serde(default)]
     pub dataset: DatasetChoice,
-    /// Stages to run in order: synth, ingest, pairs (later: prepare, train, eval, report).
+    /// Stages to run in order: synth, ingest, pairs, prepare (later: train, eval, report).
     pub stages: Vec<String>,
     #[serde(default)]
     pub synth: Option<SynthSection>,
     #[serde(default)]
     pub pairs: PairsSection,
+    #[serde(default)]
+    pub prepare: PrepareSection,
+}
+
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PrepareSection {
+    pub splits: Vec<crate::pairs::Split>,
+    pub k_v2g: usize,
+    pub size: usize,
+    pub intrinsics: crate::prep::frame::IntrinsicsSource,
+}
+
+impl Default for PrepareSection {
+    fn default() -> Self {
+        let d = PrepareOptions::default();
+        PrepareSection { splits: d.splits, k_v2g: d.k_v2g, size: d.size, intrinsics: d.intrinsics }
+    }
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -95,6 +114,12 @@ pub fn load_config(path: &Path) -> Result<PipelineConfig> {
 pub fn run_config(path: &Path) -> Result<()> {
     let cfg = load_config(path)?;
     let ingest = IngestOptions { dataset: cfg.dataset };
+    let pairs = PairsOptions {
+        ingest: ingest.clone(),
+        split_file: cfg.pairs.split_file.clone(),
+        scannet_splits: cfg.pairs.scannet_splits,
+        pair_lists: cfg.pairs.pair_lists.clone(),
+    };
     for stage in &cfg.stages {
         match stage.as_str() {
             "synth" => {
@@ -104,14 +129,18 @@ pub fn run_config(path: &Path) -> Result<()> {
                 println!("synth: {} scenes, {} frames -> {}", out.scenes.len(), out.frames_written, out.out.display());
             }
             "ingest" => println!("{}", describe_ingest(&crate::ingest::run(&cfg.data_root, &cfg.work, &ingest)?, &cfg.work)),
-            "pairs" => {
-                let opts = PairsOptions {
-                    ingest: ingest.clone(),
-                    split_file: cfg.pairs.split_file.clone(),
-                    scannet_splits: cfg.pairs.scannet_splits,
-                    pair_lists: cfg.pairs.pair_lists.clone(),
+            "pairs" => println!("{}", describe_pairs(&crate::pairs::run(&cfg.data_root, &cfg.work, &pairs)?, &cfg.work)),
+            "prepare" => {
+                let p = &cfg.prepare;
+                let opts = PrepareOptions {
+                    pairs: pairs.clone(),
+                    splits: p.splits.clone(),
+                    k_v2g: p.k_v2g,
+                    size: p.size,
+                    intrinsics: p.intrinsics,
+                    ..PrepareOptions::default()
                 };
-                println!("{}", describe_pairs(&crate::pairs::run(&cfg.data_root, &cfg.work, &opts)?, &cfg.work));
+                println!("{}", describe_prepare(&crate::prep::run::run(&cfg.data_root, &cfg.work, &opts)?, &cfg.work));
             }
             other => return Err(Error::format(path, format!("stage `{other}` is unknown or not built yet"))),
         }
@@ -130,6 +159,33 @@ pub fn demo(out: &Path, seed: u64) -> Result<()> {
     println!("{}", describe_ingest(&i, &work));
     let p = crate::pairs::run(&data, &work, &PairsOptions::default())?;
     println!("{}", describe_pairs(&p, &work));
-    println!("demo: stages not built yet in this version: prepare, train, eval, report");
+    let s = crate::prep::run::run(&data, &work, &PrepareOptions::default())?;
+    println!("{}", describe_prepare(&s, &work));
+    println!("demo: stages not built yet in this version: train, eval, report");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_pipeline_configs_parse_and_resolve_paths() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let cfg = load_config(&p).unwrap_or_else(|e| panic!("{e}"));
+                assert!(!cfg.stages.is_empty() && cfg.work.is_absolute() || cfg.work.starts_with(&dir), "{p:?}");
+                n += 1;
+            }
+        }
+        assert!(n >= 3);
+        let bad = std::env::temp_dir().join(format!("mbf-bad-{}.toml", std::process::id()));
+        std::fs::write(&bad, "data_root = 'x'\nwork = 'y'\nstages = []\nbogus = 1\n").unwrap();
+        let e = load_config(&bad).unwrap_err().to_string();
+        std::fs::remove_file(&bad).unwrap();
+        assert!(e.contains("bogus") && e.contains("mbf-bad"), "{e}");
+    }
 }

@@ -37,10 +37,12 @@ impl Dataset {
 
 /// Which layout(s) discovery may accept.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum DatasetChoice {
     #[default]
     Auto,
     #[value(name = "3dmatch")]
+    #[serde(rename = "3dmatch")]
     ThreeDMatch,
     #[value(name = "scannet")]
     ScanNet,

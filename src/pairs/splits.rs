@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
 pub enum Split {
     Train,
     Valid,
@@ -33,6 +34,7 @@ impl Split {
 
 /// ScanNet's official benchmark lists, embedded (manifests/README.md says what each is).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ScanNetSplits {
     /// UR&R's choice (1045/156/312 scans), hence the paper's.
     #[default]

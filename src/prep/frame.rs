@@ -2,7 +2,7 @@
 //! [`PreparedFrame`]): 128x128 RGB and completed depth, K, the image point pyramid,
 //! the geometric point levels and every neighbour / cross-modal index table.
 
-use super::neighbors::{build_tree, knn_within, radius_table, IndexTable};
+use super::neighbors::{knn_within, radius_table, IndexTable};
 use super::{grid, pyramid, resize};
 use crate::depth::{complete_depth, CompletionConfig};
 use crate::geom::{Intrinsics, Pose};
@@ -13,6 +13,7 @@ pub const LEVELS: usize = 3;
 
 /// Which camera model back-projects the 128x128 depth.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum IntrinsicsSource {
     /// The depth camera's K, adjusted for the depth crop (right for ScanNet, whose
     /// colour and depth cameras differ; identical to `color` on 3DMatch).
@@ -119,22 +120,20 @@ pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -
         let next = grid::grid_subsample(pts.last().expect("level 0 exists"), dl);
         pts.push(next);
     }
-    let trees: Vec<_> = pts.iter().map(|p| build_tree(p)).collect();
-    let img_trees: Vec<_> = img_pts.iter().map(|p| build_tree(p)).collect();
     let mut conv = Vec::new();
     let mut conv_counts = Vec::new();
     let (mut pool, mut up, mut p2i, mut i2p) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for l in 0..LEVELS {
         let r = cfg.radii[l];
-        let (t, c) = radius_table(&pts[l], &trees[l], &pts[l], r, cfg.limits[l]);
+        let (t, c) = radius_table(&pts[l], &pts[l], r, cfg.limits[l]);
         conv.push(t);
         conv_counts.push(c);
         if l + 1 < LEVELS {
-            pool.push(radius_table(&pts[l], &trees[l], &pts[l + 1], r, cfg.limits[l]).0);
-            up.push(knn_within(&pts[l + 1], &trees[l + 1], &pts[l], 2.0 * r, 1));
+            pool.push(radius_table(&pts[l], &pts[l + 1], r, cfg.limits[l]).0);
+            up.push(knn_within(&pts[l + 1], &pts[l], 2.0 * r, 1));
         }
-        p2i.push(knn_within(&pts[l], &trees[l], &img_pts[l], r, 1));
-        i2p.push(knn_within(&img_pts[l], &img_trees[l], &pts[l], r, cfg.k_v2g));
+        p2i.push(knn_within(&pts[l], &img_pts[l], r, 1));
+        i2p.push(knn_within(&img_pts[l], &pts[l], r, cfg.k_v2g));
     }
     PreparedFrame {
         dataset: rec.dataset,

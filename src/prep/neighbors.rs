@@ -1,13 +1,14 @@
-//! Radius-neighbour and nearest-within-radius index tables on kiddo KD-trees.
-//! Kept: supports with f32 squared distance (dx²+dy²+dz²) strictly below r², as the
-//! reference's nanoflann search. Order: by distance, ties by support index (canonical;
-//! the reference's unstable sort orders ties arbitrarily, see docs/FORMATS.md).
+//! Radius-neighbour and nearest-within-radius index tables.
+//!
+//! Kept: supports with f32 squared distance (dx²+dy²+dz², in that order) strictly below
+//! r², as the reference's nanoflann search. Order: by distance, ties by support index
+//! (canonical; the reference's unstable sort orders ties arbitrarily, docs/FORMATS.md).
+//!
+//! The search is a dense cell grid with cell = r (points sorted by cell): a query scans
+//! 3x3 runs of 3 consecutive cells, i.e. 9 contiguous slices. On 128x128 RGB-D clouds it
+//! is about 3x faster than KD-tree radius queries (docs/BENCHMARKS.md) and exact.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
-use std::num::NonZeroUsize;
-
-pub type Tree = ImmutableKdTree<f32, 3>;
 
 /// A dense index table: `width` columns per query row, padded with `shadow` (= the
 /// support count, "no neighbour").
@@ -31,125 +32,205 @@ impl IndexTable {
     }
 }
 
-pub fn build_tree(points: &[[f32; 3]]) -> Tree {
-    // new_from_slice only fails on more than u32::MAX points.
-    Tree::new_from_slice(points).expect("point count fits in u32")
+/// Supports bucketed into cubic cells of side `cell` over their bounding box.
+pub struct CellGrid {
+    cell: f32,
+    origin: [f32; 3],
+    dims: [usize; 3],
+    /// Cell c holds sorted[start[c]..start[c + 1]].
+    start: Vec<u32>,
+    /// (support point, support index), in cell order then index order.
+    sorted: Vec<([f32; 3], u32)>,
 }
 
-#[inline]
-fn sq_dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
-    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
-    dx * dx + dy * dy + dz * dz
+/// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
+const MAX_DIM: usize = 512;
+
+impl CellGrid {
+    pub fn new(points: &[[f32; 3]], r: f32) -> Self {
+        let mut mn = [f32::INFINITY; 3];
+        let mut mx = [f32::NEG_INFINITY; 3];
+        for p in points {
+            for c in 0..3 {
+                mn[c] = mn[c].min(p[c]);
+                mx[c] = mx[c].max(p[c]);
+            }
+        }
+        if points.is_empty() {
+            mn = [0.0; 3];
+            mx = [0.0; 3];
+        }
+        let extent = (0..3).map(|c| mx[c] - mn[c]).fold(0.0f32, f32::max);
+        // A cell never smaller than r keeps the 3x3x3 scan exhaustive.
+        let cell = r.max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
+        let dims: [usize; 3] = std::array::from_fn(|c| ((mx[c] - mn[c]) / cell) as usize + 1);
+        let mut g = CellGrid { cell, origin: mn, dims, start: Vec::new(), sorted: Vec::new() };
+        let n_cells = dims[0] * dims[1] * dims[2];
+        let cells: Vec<usize> = points.iter().map(|p| g.cell_of(p)).collect();
+        let mut start = vec![0u32; n_cells + 1];
+        for &c in &cells {
+            start[c + 1] += 1;
+        }
+        for c in 0..n_cells {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut sorted = vec![([0.0; 3], 0u32); points.len()];
+        for (i, (&c, p)) in cells.iter().zip(points).enumerate() {
+            sorted[fill[c] as usize] = (*p, i as u32);
+            fill[c] += 1;
+        }
+        g.start = start;
+        g.sorted = sorted;
+        g
+    }
+
+    pub fn len(&self) -> usize {
+        self.sorted.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.sorted.is_empty()
+    }
+
+    fn coord(&self, p: &[f32; 3], c: usize) -> isize {
+        ((p[c] - self.origin[c]) / self.cell).floor() as isize
+    }
+
+    fn cell_of(&self, p: &[f32; 3]) -> usize {
+        let i: [usize; 3] = std::array::from_fn(|c| self.coord(p, c).clamp(0, self.dims[c] as isize - 1) as usize);
+        i[0] + self.dims[0] * (i[1] + self.dims[1] * i[2])
+    }
+
+    /// Appends every support strictly within r of q as packed (distance bits, index)
+    /// keys: positive f32 bits order like the values, so sorting the u64 sorts by
+    /// (distance, index).
+    fn within(&self, q: &[f32; 3], r2: f32, out: &mut Vec<u64>) {
+        let i: [isize; 3] = std::array::from_fn(|c| self.coord(q, c));
+        let d = self.dims.map(|x| x as isize);
+        let (x0, x1) = ((i[0] - 1).max(0), (i[0] + 1).min(d[0] - 1));
+        if x0 > x1 {
+            return;
+        }
+        for z in (i[2] - 1).max(0)..=(i[2] + 1).min(d[2] - 1) {
+            for y in (i[1] - 1).max(0)..=(i[1] + 1).min(d[1] - 1) {
+                let row = (d[0] * (y + d[1] * z)) as usize;
+                let (a, b) = (self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
+                for (s, idx) in &self.sorted[a..b] {
+                    let (dx, dy, dz) = (s[0] - q[0], s[1] - q[1], s[2] - q[2]);
+                    let dist = dx * dx + dy * dy + dz * dz;
+                    if dist < r2 {
+                        out.push(((dist.to_bits() as u64) << 32) | *idx as u64);
+                    }
+                }
+            }
+        }
+    }
 }
 
-/// Every support strictly within `r` of `q`, sorted by (distance, index).
-fn sorted_within(tree: &Tree, supports: &[[f32; 3]], q: &[f32; 3], r2: f32) -> Vec<(f32, u32)> {
-    let mut v: Vec<(f32, u32)> = tree
-        .query(q)
-        .within::<SquaredEuclidean<f32>>(r2)
-        .unsorted()
-        .execute()
-        .into_iter()
-        .map(|n| (sq_dist(&supports[n.item as usize], q), n.item as u32))
-        .filter(|&(d, _)| d < r2)
+/// For each query: the untruncated count within r and the first `keep` supports by
+/// (distance, index), padded with the shadow.
+fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (Vec<i32>, Vec<u32>) {
+    let grid = CellGrid::new(supports, r);
+    let shadow = supports.len() as i32;
+    let r2 = r * r;
+    let rows: Vec<(Vec<i32>, u32)> = queries
+        .par_chunks(256)
+        .map_init(Vec::new, |buf, chunk| {
+            let mut idx = Vec::with_capacity(chunk.len() * keep);
+            let mut counts = Vec::with_capacity(chunk.len());
+            for q in chunk {
+                buf.clear();
+                grid.within(q, r2, buf);
+                let n = buf.len();
+                if n > keep {
+                    buf.select_nth_unstable(keep);
+                    buf.truncate(keep);
+                }
+                buf.sort_unstable();
+                idx.extend(buf.iter().map(|&k| (k & 0xffff_ffff) as i32));
+                idx.extend(std::iter::repeat_n(shadow, keep - buf.len()));
+                counts.push(n as u32);
+            }
+            (idx, counts)
+        })
+        .flat_map_iter(|(idx, counts)| {
+            let keep = keep.max(1);
+            idx.chunks(keep).map(<[i32]>::to_vec).zip(counts).collect::<Vec<_>>()
+        })
         .collect();
-    v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    v
+    let counts = rows.iter().map(|r| r.1).collect();
+    (rows.into_iter().flat_map(|r| r.0).collect(), counts)
 }
 
 /// Radius neighbours of every query, truncated to `limit` columns; the table has
 /// min(limit, largest count) columns, as the reference. Also returns the untruncated
 /// counts (for limit calibration).
-pub fn radius_table(supports: &[[f32; 3]], tree: &Tree, queries: &[[f32; 3]], r: f32, limit: usize) -> (IndexTable, Vec<u32>) {
-    let r2 = r * r;
-    let rows: Vec<Vec<(f32, u32)>> = queries.par_iter().map(|q| sorted_within(tree, supports, q, r2)).collect();
-    let counts: Vec<u32> = rows.iter().map(|r| r.len() as u32).collect();
-    let width = rows.iter().map(Vec::len).max().unwrap_or(0).min(limit);
+pub fn radius_table(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: usize) -> (IndexTable, Vec<u32>) {
+    let keep = limit.min(supports.len());
+    let (idx, counts) = search(supports, queries, r, keep);
+    let width = counts.iter().copied().max().unwrap_or(0) as usize;
+    let width = width.min(keep);
     let shadow = supports.len() as i32;
-    let mut idx = vec![shadow; queries.len() * width];
-    for (i, row) in rows.iter().enumerate() {
-        for (j, &(_, s)) in row.iter().take(width).enumerate() {
-            idx[i * width + j] = s as i32;
-        }
-    }
+    let idx = if width == keep {
+        idx
+    } else {
+        idx.chunks(keep.max(1)).flat_map(|row| row[..width].iter().copied()).collect()
+    };
     (IndexTable { width, shadow, idx }, counts)
 }
 
-/// Up to `k` nearest supports strictly within `r` of each query, by (distance, index).
-/// Ties exactly at the k-th place resolve as kiddo returns them.
-pub fn knn_within(supports: &[[f32; 3]], tree: &Tree, queries: &[[f32; 3]], r: f32, k: usize) -> IndexTable {
-    let r2 = r * r;
+/// Up to `k` nearest supports strictly within `r` of each query, by (distance, index);
+/// always `k` columns.
+pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize) -> IndexTable {
     let shadow = supports.len() as i32;
-    let Some(kk) = NonZeroUsize::new(k.min(supports.len())) else {
+    if supports.is_empty() {
         return IndexTable { width: k, shadow, idx: vec![shadow; queries.len() * k] };
-    };
-    let rows: Vec<Vec<i32>> = queries
-        .par_iter()
-        .map(|q| {
-            let mut v: Vec<(f32, u32)> = tree
-                .query(q)
-                .nearest_n::<SquaredEuclidean<f32>>(kk)
-                .within(r2)
-                .unsorted()
-                .execute()
-                .into_iter()
-                .map(|n| (sq_dist(&supports[n.item as usize], q), n.item as u32))
-                .filter(|&(d, _)| d < r2)
-                .collect();
-            v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            let mut row: Vec<i32> = v.into_iter().map(|(_, s)| s as i32).collect();
-            row.resize(k, shadow);
-            row
-        })
-        .collect();
-    IndexTable { width: k, shadow, idx: rows.concat() }
+    }
+    let (idx, _) = search(supports, queries, r, k);
+    IndexTable { width: k, shadow, idx }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn brute(supports: &[[f32; 3]], q: &[f32; 3], r: f32) -> Vec<(f32, u32)> {
-        let mut v: Vec<(f32, u32)> = supports
-            .iter()
-            .enumerate()
-            .map(|(i, s)| (sq_dist(s, q), i as u32))
-            .filter(|&(d, _)| d < r * r)
-            .collect();
+    fn sq(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+        let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+        dx * dx + dy * dy + dz * dz
+    }
+
+    fn brute(supports: &[[f32; 3]], q: &[f32; 3], r: f32) -> Vec<i32> {
+        let mut v: Vec<(f32, i32)> =
+            supports.iter().enumerate().map(|(i, s)| (sq(s, q), i as i32)).filter(|&(d, _)| d < r * r).collect();
         v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        v
+        v.into_iter().map(|x| x.1).collect()
     }
 
     #[test]
-    fn tables_match_brute_force_including_grid_ties() {
-        // A mm-quantised pixel-like grid has many exactly equal distances.
-        let mut pts = Vec::new();
+    fn tables_match_brute_force_including_grid_ties_and_outliers() {
+        // A mm-quantised pixel-like grid has many exactly equal distances; the far point
+        // and the points at the origin (holes) stretch the box.
+        let mut pts = vec![[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [40.0, -3.0, 9.0]];
         for i in 0..40 {
             for j in 0..40 {
                 pts.push([i as f32 * 0.01, j as f32 * 0.01, 1.0 + ((i * j) % 3) as f32 * 0.001]);
             }
         }
-        let tree = build_tree(&pts);
-        let queries: Vec<[f32; 3]> = pts.iter().step_by(7).copied().collect();
-        let (t, counts) = radius_table(&pts, &tree, &queries, 0.035, 30);
+        let queries: Vec<[f32; 3]> = pts.iter().step_by(7).copied().chain([[0.2, 0.2, 0.97]]).collect();
+        let (t, counts) = radius_table(&pts, &queries, 0.035, 30);
         assert!(t.width == 30 && counts.iter().any(|&c| c > 30));
-        let knn = knn_within(&pts, &tree, &queries, 0.035, 5);
+        let knn = knn_within(&pts, &queries, 0.035, 5);
         for (i, q) in queries.iter().enumerate() {
             let b = brute(&pts, q, 0.035);
             assert_eq!(counts[i] as usize, b.len());
-            let want: Vec<i32> = b.iter().take(30).map(|x| x.1 as i32).chain(std::iter::repeat(pts.len() as i32)).take(30).collect();
-            assert_eq!(t.row(i), &want[..], "query {i}");
-            // kNN: same distances as brute force (ties at the cut may pick other indices).
-            for (j, &s) in knn.row(i).iter().enumerate() {
-                if j < b.len() {
-                    assert_eq!(sq_dist(&pts[s as usize], q), b[j].0);
-                } else {
-                    assert_eq!(s, pts.len() as i32);
-                }
-            }
+            let pad = |n: usize| b.iter().copied().chain(std::iter::repeat(pts.len() as i32)).take(n).collect::<Vec<_>>();
+            assert_eq!(t.row(i), &pad(30)[..], "query {i}");
+            assert_eq!(knn.row(i), &pad(5)[..], "knn query {i}");
         }
-        // Nothing within range gives a row of shadows.
-        let far = knn_within(&pts, &tree, &[[9.0, 9.0, 9.0]], 0.1, 1);
+        let far = knn_within(&pts, &[[9.0, 9.0, 9.0]], 0.1, 1);
         assert_eq!(far.idx, vec![pts.len() as i32]);
+        // The table is only as wide as the largest neighbourhood.
+        let (narrow, _) = radius_table(&pts[3..6], &pts[3..6], 0.015, 30);
+        assert_eq!(narrow.width, 3, "the middle point: itself and two at 1 cm");
     }
 }

@@ -28,6 +28,8 @@ pub struct PrepareOptions {
     pub k_v2g: usize,
     pub intrinsics: IntrinsicsSource,
     pub keep_negative_depth: bool,
+    /// Network input size (the reference's img_dim, 128; the goldens' small case is 48).
+    pub size: usize,
 }
 
 impl Default for PrepareOptions {
@@ -41,6 +43,7 @@ impl Default for PrepareOptions {
             k_v2g: 32,
             intrinsics: IntrinsicsSource::Depth,
             keep_negative_depth: false,
+            size: 128,
         }
     }
 }
@@ -146,6 +149,7 @@ fn settings_for(
         k_v2g: opts.k_v2g,
         intrinsics: opts.intrinsics,
         keep_negative_depth: opts.keep_negative_depth,
+        size: opts.size,
         ..PrepConfig::for_dataset(d)
     };
     let calibrated = match first_train.and_then(|p| Some((p.row0?, p.row1?))) {
@@ -255,6 +259,7 @@ fn write_unit(
     progress: &indicatif::ProgressBar,
 ) -> Result<Marker> {
     let path = dir.join(&u.file);
+    remove_stale_temporaries(dir, &u.file)?;
     let mut writer: Option<StreamingWriter> = None;
     let mut done = Vec::new();
     let mut rejects = Vec::new();
@@ -298,6 +303,20 @@ fn write_unit(
     };
     crate::io::write_json_atomic(&marker_path(dir, &u.file), &m)?;
     Ok(m)
+}
+
+/// Removes what a killed earlier run left of this unit. Units belong to one runner, so
+/// no live process can own these.
+fn remove_stale_temporaries(dir: &Path, file: &str) -> Result<()> {
+    let prefixes = [format!("{file}.tmp-"), format!("{file}.done.tmp-")];
+    for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let p = e.map_err(|e| Error::io(dir, e))?.path();
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        if prefixes.iter().any(|x| name.starts_with(x.as_str())) {
+            std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
+        }
+    }
+    Ok(())
 }
 
 /// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from every valid marker.

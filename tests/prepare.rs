@@ -1,0 +1,163 @@
+//! prepare end to end on synthetic data: tables against brute force, sharded runs equal
+//! to a single run, resume after kill -9 byte-identical, verify, and the reader.
+
+use mbf_pipe::pairs::Split;
+use mbf_pipe::prep::reader::ShardStore;
+use mbf_pipe::prep::run::{self, shards_dir, PrepareOptions};
+use mbf_pipe::synth::{synthesize, SynthConfig, SynthLayout};
+use std::path::Path;
+use std::sync::Arc;
+
+const SIZE: usize = 48;
+
+fn data(dir: &Path, frames: usize) {
+    let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 3, frames, seed: 11, depth_size: (160, 120), ..SynthConfig::default() };
+    synthesize(&cfg, dir).unwrap();
+}
+
+fn opts() -> PrepareOptions {
+    PrepareOptions { size: SIZE, frames_per_file: 6, row_group: 3, ..PrepareOptions::default() }
+}
+
+/// Every shard file's bytes, by name (markers included: they hash the files).
+fn shard_bytes(work: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(shards_dir(work))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "parquet" || x == "done"))
+        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
+        .collect();
+    v.sort();
+    v
+}
+
+fn sq(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    dx * dx + dy * dy + dz * dz
+}
+
+/// Brute-force radius search: (squared distance, index) strictly inside r, sorted.
+fn brute(sup: &[[f32; 3]], q: &[f32; 3], r: f32) -> Vec<(f32, i32)> {
+    let mut v: Vec<(f32, i32)> =
+        sup.iter().enumerate().map(|(i, s)| (sq(s, q), i as i32)).filter(|x| x.0 < r * r).collect();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    v
+}
+
+#[test]
+fn tables_match_brute_force_and_reader_round_trips() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
+    data(&root, 45);
+    let o = PrepareOptions { splits: vec![Split::Test], ..opts() };
+    let s = run::run(&root, &work, &o).unwrap();
+    assert!(s.index_complete && s.frames_written > 0, "{s:?}");
+    let store = Arc::new(ShardStore::open(&work).unwrap());
+    let tables = mbf_pipe::io::parquet::read_table(&shards_dir(&work).join("test-00000.parquet")).unwrap();
+    let frames = mbf_pipe::prep::shard::from_table(&tables).unwrap();
+    let cfg = &s.settings["test/3dmatch"];
+    assert_eq!(cfg.limits, [37, 18, 22]);
+    for f in frames.iter().take(2) {
+        assert_eq!(store.get(&f.scene, f.frame_id).unwrap(), *f, "random access equals the table row");
+        assert_eq!(f.depth.len(), SIZE * SIZE);
+        for l in 0..3 {
+            let r = cfg.radii[l];
+            let (pts, img) = (&f.pts[l], &f.img_pts[l]);
+            assert_eq!(img.len(), (SIZE >> l) * (SIZE >> l));
+            for (i, q) in pts.iter().enumerate() {
+                // Conv neighbours: exactly the brute-force order (canonical ties), truncated.
+                let b = brute(pts, q, r);
+                let want: Vec<i32> = b.iter().map(|x| x.1).chain(std::iter::repeat(pts.len() as i32)).take(f.conv[l].width).collect();
+                assert_eq!(f.conv[l].row(i), &want[..], "conv l{l} row {i}");
+                // V2G: the k nearest image points within r (distances equal; ties may differ at the cut).
+                let bi = brute(img, q, r);
+                for (j, &s) in f.i2p[l].row(i).iter().enumerate() {
+                    match bi.get(j) {
+                        Some(&(d, _)) => assert_eq!(sq(&img[s as usize], q), d, "i2p l{l} row {i} col {j}"),
+                        None => assert_eq!(s, img.len() as i32),
+                    }
+                }
+            }
+            for (i, q) in img.iter().enumerate() {
+                let b = brute(pts, q, r);
+                let s = f.p2i[l].row(i)[0];
+                match b.first() {
+                    Some(&(d, _)) => assert_eq!(sq(&pts[s as usize], q), d, "p2i l{l} row {i}"),
+                    None => assert_eq!(s, pts.len() as i32),
+                }
+            }
+            if l < 2 {
+                for (i, q) in f.pts[l + 1].iter().enumerate() {
+                    let b = brute(pts, q, r);
+                    let want: Vec<i32> = b.iter().map(|x| x.1).chain(std::iter::repeat(pts.len() as i32)).take(f.pool[l].width).collect();
+                    assert_eq!(f.pool[l].row(i), &want[..], "pool l{l} row {i}");
+                }
+                for (i, q) in pts.iter().enumerate() {
+                    let b = brute(&f.pts[l + 1], q, 2.0 * r);
+                    let s = f.up[l].row(i)[0];
+                    match b.first() {
+                        Some(&(d, _)) => assert_eq!(sq(&f.pts[l + 1][s as usize], q), d),
+                        None => assert_eq!(s, f.pts[l + 1].len() as i32),
+                    }
+                }
+            }
+        }
+    }
+    // Prefetching yields the same frames in order.
+    let keys: Vec<_> = frames.iter().map(|f| (f.scene.clone(), f.frame_id)).collect();
+    let got: Vec<_> = store.prefetch(keys, 2).map(|r| r.unwrap()).collect();
+    assert_eq!(got, frames);
+    assert!(run::verify(&work).unwrap().contains("all consistent"));
+    // A damaged shard is caught by verify.
+    let p = shards_dir(&work).join("test-00000.parquet");
+    let mut b = std::fs::read(&p).unwrap();
+    let mid = b.len() / 2;
+    b[mid] ^= 0xff;
+    std::fs::write(&p, b).unwrap();
+    assert!(run::verify(&work).unwrap_err().to_string().contains("test-00000.parquet"));
+}
+
+#[test]
+fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("data");
+    data(&root, 45);
+    let whole = tmp.path().join("whole");
+    run::run(&root, &whole, &opts()).unwrap();
+    let reference = shard_bytes(&whole);
+    assert!(reference.len() > 6, "several files");
+
+    let sharded = tmp.path().join("sharded");
+    for i in 0..3 {
+        let s = run::run(&root, &sharded, &PrepareOptions { shard: (i, 3), ..opts() }).unwrap();
+        assert_eq!(s.index_complete, i == 2, "the index completes with the last shard");
+    }
+    assert_eq!(shard_bytes(&sharded), reference);
+    run::merge_index(&sharded).unwrap();
+    let idx = |w: &Path| std::fs::read(shards_dir(w).join(run::INDEX_FILE)).unwrap();
+    assert_eq!(idx(&sharded), idx(&whole));
+
+    // kill -9 mid-run, then rerun: the same bytes as the uninterrupted run.
+    let killed = tmp.path().join("killed");
+    let bin = env!("CARGO_BIN_EXE_mbf-pipe");
+    let args = ["prepare", root.to_str().unwrap(), "--out", killed.to_str().unwrap(), "--size", "48", "--frames-per-file", "6"];
+    let mut child = std::process::Command::new(bin).args(args).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let done = std::fs::read_dir(shards_dir(&killed)).map(|d| d.filter_map(|e| e.ok()).filter(|e| e.path().extension().is_some_and(|x| x == "done")).count()).unwrap_or(0);
+        if done >= 1 || t0.elapsed().as_secs() > 300 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let partial = shard_bytes(&killed);
+    assert!(partial.len() < reference.len(), "killed before the end");
+    let out = std::process::Command::new(bin).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("already done"));
+    assert_eq!(shard_bytes(&killed), reference);
+    // A killed run's temporaries are not left behind by the rerun.
+    assert!(std::fs::read_dir(shards_dir(&killed)).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-")));
+}
