@@ -14,6 +14,7 @@ pub mod pipeline;
 pub mod prep;
 pub mod progress;
 pub mod register;
+pub mod report;
 pub mod rng;
 pub mod shared;
 pub mod synth;

@@ -3,7 +3,9 @@
 
 use clap::{Parser, Subcommand};
 use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
+use mbf_pipe::eval::run::{EvalOptions, Method};
 use mbf_pipe::pairs::{PairsOptions, ScanNetSplits, Split};
+use mbf_pipe::report::Format;
 use mbf_pipe::prep::{self, frame::IntrinsicsSource, run::PrepareOptions};
 use mbf_pipe::synth::{SynthConfig, SynthLayout};
 use std::path::PathBuf;
@@ -125,10 +127,41 @@ enum Cmd {
     },
     /// Train PointMBF without labels through the differentiable renderer.
     Train,
-    /// Register the pairs of a split and write a per-pair metrics table.
-    Eval,
-    /// The paper's tables beside measured rows, and plots.
-    Report,
+    /// Register the pairs of a split and write a per-pair metrics table (reads the shards).
+    Eval {
+        #[arg(long, default_value = "work")]
+        work: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: String,
+        #[arg(long, value_enum)]
+        method: Method,
+        /// Model weights (safetensors) for learned methods.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        #[arg(long, default_value_t = 77)]
+        seed: u64,
+        /// Only the first N pairs.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The paper's tables beside measured rows (from eval tables), and error CDF plots.
+    Report {
+        /// Eval tables (from `mbf-pipe eval`).
+        evals: Vec<PathBuf>,
+        /// Print Table 1 (pairwise registration) with the paper's rows.
+        #[arg(long)]
+        table1: bool,
+        #[arg(long, value_enum, default_value_t = Format::Md)]
+        format: Format,
+        /// Write the table here instead of standard output.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also draw error CDFs per method into this PNG.
+        #[arg(long)]
+        cdf: Option<PathBuf>,
+    },
     /// Run a scheduled reproduction described by a pipelines/*.toml file.
     Run {
         config: PathBuf,
@@ -235,8 +268,36 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Train => not_built("train")?,
-        Cmd::Eval => not_built("eval")?,
-        Cmd::Report => not_built("report")?,
+        Cmd::Eval { work, split, method, checkpoint, seed, limit, out } => {
+            if checkpoint.is_some() {
+                not_built("eval with a checkpoint (the network)")?;
+            }
+            let rows = mbf_pipe::eval::run::evaluate(&work, &EvalOptions { split, method, seed, limit })?;
+            mbf_pipe::eval::run::write_rows(&out, &rows)?;
+            println!("{}", mbf_pipe::pipeline::describe_eval(&rows, &out));
+        }
+        Cmd::Report { evals, table1, format, out, cdf } => {
+            if !table1 && cdf.is_none() {
+                anyhow::bail!("say what to report: --table1 and/or --cdf FILE.png");
+            }
+            if evals.is_empty() {
+                anyhow::bail!("report needs at least one eval table (from `mbf-pipe eval`)");
+            }
+            if table1 {
+                let text = mbf_pipe::report::table1(&evals, format)?;
+                match out {
+                    Some(p) => {
+                        mbf_pipe::io::write_bytes_atomic(&p, text.as_bytes())?;
+                        println!("report: Table 1 -> {}", p.display());
+                    }
+                    None => print!("{text}"),
+                }
+            }
+            if let Some(p) = cdf {
+                mbf_pipe::report::cdf::cdf_from_evals(&evals, &p)?;
+                println!("report: CDF plot -> {}", p.display());
+            }
+        }
         Cmd::Run { config } => mbf_pipe::pipeline::run_config(&config)?,
         Cmd::Demo { out, seed } => mbf_pipe::pipeline::demo(&out, seed)?,
         Cmd::Bench { which, frames } => println!("{}", mbf_pipe::bench::run(which, frames)?),

@@ -45,6 +45,24 @@ pub fn describe_prepare(s: &crate::prep::run::PrepareSummary, work: &Path) -> St
     )
 }
 
+pub fn describe_eval(rows: &[crate::eval::run::EvalRow], out: &Path) -> String {
+    let metrics: Vec<_> = rows.iter().map(|r| r.metrics).collect();
+    let t = crate::eval::summary::Table1Row::from_metrics(&metrics);
+    let ms = rows.iter().map(|r| r.features_ms + r.correspondences_ms + r.fitting_ms).sum::<f64>() / rows.len().max(1) as f64;
+    format!(
+        "eval {}: {} pairs, rotation acc@5 {:.1} % (median {:.2} deg), translation acc@5 {:.1} % (median {:.2} cm), chamfer median {:.3}; {:.0} ms/pair -> {}",
+        rows.first().map(|r| r.method.as_str()).unwrap_or("-"),
+        rows.len(),
+        t.rot_acc[0],
+        t.rot_median,
+        t.trans_acc[0],
+        t.trans_median,
+        t.chamfer_median,
+        ms,
+        out.display()
+    )
+}
+
 /// A scheduled reproduction run (see pipelines/README.md).
 #[derive(Clone, Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]

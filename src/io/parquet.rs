@@ -89,6 +89,8 @@ fn props(row_group: usize) -> WriterProperties {
     WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")))
         .set_max_row_group_row_count(Some(row_group.max(1)))
+        // Point coordinates and indices are nearly all distinct: dictionaries only cost time.
+        .set_dictionary_enabled(false)
         .build()
 }
 

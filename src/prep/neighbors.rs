@@ -4,9 +4,10 @@
 //! r², as the reference's nanoflann search. Order: by distance, ties by support index
 //! (canonical; the reference's unstable sort orders ties arbitrarily, docs/FORMATS.md).
 //!
-//! The search is a dense cell grid with cell = r (points sorted by cell): a query scans
-//! 3x3 runs of 3 consecutive cells, i.e. 9 contiguous slices. On 128x128 RGB-D clouds it
-//! is about 3x faster than KD-tree radius queries (docs/BENCHMARKS.md) and exact.
+//! The search is a dense cell grid with cell = r/2 (points sorted by cell, x fastest): a
+//! query scans, for each (y, z) cell row that can hold points within r, the one
+//! contiguous run of cells overlapping [x - r, x + r]. On 128x128 RGB-D clouds this is
+//! several times faster than KD-tree radius queries (docs/BENCHMARKS.md), and exact.
 
 use rayon::prelude::*;
 
@@ -45,6 +46,8 @@ pub struct CellGrid {
 
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
 const MAX_DIM: usize = 512;
+/// Cells per radius: smaller cells scan less empty volume per query.
+const SUB: f32 = 2.0;
 
 impl CellGrid {
     pub fn new(points: &[[f32; 3]], r: f32) -> Self {
@@ -61,8 +64,7 @@ impl CellGrid {
             mx = [0.0; 3];
         }
         let extent = (0..3).map(|c| mx[c] - mn[c]).fold(0.0f32, f32::max);
-        // A cell never smaller than r keeps the 3x3x3 scan exhaustive.
-        let cell = r.max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
+        let cell = (r / SUB).max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
         let dims: [usize; 3] = std::array::from_fn(|c| ((mx[c] - mn[c]) / cell) as usize + 1);
         let mut g = CellGrid { cell, origin: mn, dims, start: Vec::new(), sorted: Vec::new() };
         let n_cells = dims[0] * dims[1] * dims[2];
@@ -92,27 +94,40 @@ impl CellGrid {
         self.sorted.is_empty()
     }
 
-    fn coord(&self, p: &[f32; 3], c: usize) -> isize {
-        ((p[c] - self.origin[c]) / self.cell).floor() as isize
-    }
-
     fn cell_of(&self, p: &[f32; 3]) -> usize {
-        let i: [usize; 3] = std::array::from_fn(|c| self.coord(p, c).clamp(0, self.dims[c] as isize - 1) as usize);
+        let i: [usize; 3] = std::array::from_fn(|c| {
+            (((p[c] - self.origin[c]) / self.cell).floor() as isize).clamp(0, self.dims[c] as isize - 1) as usize
+        });
         i[0] + self.dims[0] * (i[1] + self.dims[1] * i[2])
     }
 
     /// Appends every support strictly within r of q as packed (distance bits, index)
     /// keys: positive f32 bits order like the values, so sorting the u64 sorts by
     /// (distance, index).
-    fn within(&self, q: &[f32; 3], r2: f32, out: &mut Vec<u64>) {
-        let i: [isize; 3] = std::array::from_fn(|c| self.coord(q, c));
+    fn within(&self, q: &[f32; 3], r: f32, out: &mut Vec<u64>) {
+        let r2 = r * r;
         let d = self.dims.map(|x| x as isize);
-        let (x0, x1) = ((i[0] - 1).max(0), (i[0] + 1).min(d[0] - 1));
-        if x0 > x1 {
-            return;
-        }
-        for z in (i[2] - 1).max(0)..=(i[2] + 1).min(d[2] - 1) {
-            for y in (i[1] - 1).max(0)..=(i[1] + 1).min(d[1] - 1) {
+        // Cell ranges overlapping [q - r, q + r] per axis (clamped to the grid), with a
+        // margin far above f32 rounding so that no support within r is skipped.
+        const MARGIN: f32 = 1e-3;
+        let span = |c: usize| {
+            let lo = ((q[c] - r - self.origin[c]) / self.cell - MARGIN).floor() as isize;
+            let hi = ((q[c] + r - self.origin[c]) / self.cell + MARGIN).floor() as isize;
+            (lo.max(0), hi.min(d[c] - 1))
+        };
+        let ((x0, x1), (y0, y1), (z0, z1)) = (span(0), span(1), span(2));
+        // Squared distance from q to a cell's slab along one axis.
+        let gap = |c: usize, i: isize| {
+            let lo = self.origin[c] + i as f32 * self.cell;
+            let g = (lo - q[c]).max(q[c] - (lo + self.cell)).max(0.0);
+            g * g
+        };
+        for z in z0..=z1 {
+            let gz = gap(2, z);
+            for y in y0..=y1 {
+                if gz + gap(1, y) >= r2 * (1.0 + MARGIN) {
+                    continue;
+                }
                 let row = (d[0] * (y + d[1] * z)) as usize;
                 let (a, b) = (self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
                 for (s, idx) in &self.sorted[a..b] {
@@ -132,15 +147,14 @@ impl CellGrid {
 fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (Vec<i32>, Vec<u32>) {
     let grid = CellGrid::new(supports, r);
     let shadow = supports.len() as i32;
-    let r2 = r * r;
-    let rows: Vec<(Vec<i32>, u32)> = queries
+    let chunks: Vec<(Vec<i32>, Vec<u32>)> = queries
         .par_chunks(256)
         .map_init(Vec::new, |buf, chunk| {
             let mut idx = Vec::with_capacity(chunk.len() * keep);
             let mut counts = Vec::with_capacity(chunk.len());
             for q in chunk {
                 buf.clear();
-                grid.within(q, r2, buf);
+                grid.within(q, r, buf);
                 let n = buf.len();
                 if n > keep {
                     buf.select_nth_unstable(keep);
@@ -153,13 +167,14 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
             }
             (idx, counts)
         })
-        .flat_map_iter(|(idx, counts)| {
-            let keep = keep.max(1);
-            idx.chunks(keep).map(<[i32]>::to_vec).zip(counts).collect::<Vec<_>>()
-        })
         .collect();
-    let counts = rows.iter().map(|r| r.1).collect();
-    (rows.into_iter().flat_map(|r| r.0).collect(), counts)
+    let mut idx = Vec::with_capacity(queries.len() * keep);
+    let mut counts = Vec::with_capacity(queries.len());
+    for (i, c) in chunks {
+        idx.extend(i);
+        counts.extend(c);
+    }
+    (idx, counts)
 }
 
 /// Radius neighbours of every query, truncated to `limit` columns; the table has
