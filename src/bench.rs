@@ -12,12 +12,19 @@ pub enum Which {
     Ingest,
     /// The whole prepare stage on 640x480 frames (all cores), and its steps on one thread.
     Prepare,
+    /// Correspondences for 16384 x 16384 32-d descriptors, both directions, top-200 each.
+    Corr,
 }
 
 pub fn run(which: Which, frames: usize) -> Result<String> {
     match which {
         Which::Ingest => bench_ingest(frames),
         Which::Prepare => bench_prepare(frames),
+        Which::Corr => Ok(format!(
+            "bench corr: 16384 x 16384 32-d, both directions, top-200 each, {} threads: {:.1} ms (median of 5)",
+            rayon::current_num_threads(),
+            crate::register::correspondences::bench_correspondences(16384)
+        )),
     }
 }
 

@@ -1,0 +1,29 @@
+//! Registration of one pair from its per-pixel descriptors (reference spec 4 and 5):
+//! ratio-test correspondences, then randomised weighted Procrustes.
+
+pub mod correspondences;
+pub mod knn;
+pub mod procrustes;
+pub mod ransac;
+
+use crate::geom::Pose;
+
+/// Matches between two views: pixel indices into view 0 and view 1 with their ratio weights;
+/// the first k from the view0->view1 direction, then k from view1->view0.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Matches {
+    pub idx0: Vec<u32>,
+    pub idx1: Vec<u32>,
+    pub weight: Vec<f32>,
+}
+
+/// A registration result.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Estimate {
+    /// Maps view-0 points to view 1.
+    pub rt: Pose,
+    /// Which hypothesis was selected.
+    pub best_hypothesis: usize,
+    /// Its score (lower is better), after refinement if any.
+    pub score: f64,
+}
