@@ -1,0 +1,55 @@
+//! Classical registration baselines of Table 1 (ICP, FPFH + RANSAC) on the two views' pixel
+//! points, holes removed. Every result maps view-0 coordinates into view 1.
+
+pub mod fpfh;
+pub mod icp;
+pub mod normals;
+#[cfg(test)]
+mod test_scene;
+
+use crate::geom::Pose;
+
+use fpfh::{fpfh_ransac, FpfhConfig};
+use icp::{icp_point_to_plane, icp_point_to_point, IcpConfig};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Baseline {
+    /// No motion: the floor any method should beat.
+    Identity,
+    /// The ground truth itself: the ceiling (and a check of the metrics).
+    Gt,
+    /// Point-to-point ICP from identity.
+    Icp,
+    /// Point-to-plane ICP from identity.
+    IcpPlane,
+    /// FPFH features + RANSAC, refined by point-to-plane ICP.
+    Fpfh,
+}
+
+impl Baseline {
+    /// The view0->view1 estimate from `src` (view 0) and `dst` (view 1) with default
+    /// parameters. The ICP variants start from identity: test pairs are 20 frames apart, so
+    /// the views are close. `seed` drives FPFH's RANSAC only.
+    pub fn register(&self, src: &[[f32; 3]], dst: &[[f32; 3]], gt: &Pose, seed: u64) -> Pose {
+        match self {
+            Baseline::Identity => Pose::identity(),
+            Baseline::Gt => *gt,
+            Baseline::Icp => icp_point_to_point(src, dst, &Pose::identity(), &IcpConfig::default()).rt,
+            Baseline::IcpPlane => icp_point_to_plane(src, dst, &Pose::identity(), &IcpConfig::default()).rt,
+            Baseline::Fpfh => fpfh_ransac(src, dst, &FpfhConfig::default(), seed),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn identity_and_gt_baselines() {
+        let gt = test_scene::pose(Vector3::y(), 10.0, Vector3::new(0.1, 0.0, 0.0));
+        assert_eq!(Baseline::Identity.register(&[], &[], &gt, 0), Pose::identity());
+        assert_eq!(Baseline::Gt.register(&[], &[], &gt, 0), gt);
+    }
+}
