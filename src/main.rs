@@ -166,7 +166,7 @@ enum Cmd {
     Run {
         config: PathBuf,
     },
-    /// Every built stage on freshly synthesised data: synth, ingest, pairs (more as stages land).
+    /// Every built stage on freshly synthesised data: synth, ingest, pairs, prepare, eval, report.
     Demo {
         #[arg(long, default_value = "demo-work")]
         out: PathBuf,

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::ingest::{DatasetChoice, IngestOptions, IngestSummary};
 use crate::pairs::{PairsOptions, PairsSummary, ScanNetSplits};
+use crate::eval::run::{EvalOptions, Method};
 use crate::prep::run::PrepareOptions;
 use crate::synth::{SynthConfig, SynthLayout};
 use std::path::{Path, PathBuf};
@@ -166,7 +167,8 @@ pub fn run_config(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Every built stage on freshly synthesised data, printing what each produced.
+/// Every built stage on freshly synthesised data, printing what each produced: synth,
+/// ingest, pairs, prepare, eval of the classical methods, report.
 pub fn demo(out: &Path, seed: u64) -> Result<()> {
     let data = out.join("data");
     let work = out.join("work");
@@ -179,7 +181,22 @@ pub fn demo(out: &Path, seed: u64) -> Result<()> {
     println!("{}", describe_pairs(&p, &work));
     let s = crate::prep::run::run(&data, &work, &PrepareOptions::default())?;
     println!("{}", describe_prepare(&s, &work));
-    println!("demo: stages not built yet in this version: train, eval, report");
+    let mut evals = Vec::new();
+    for method in [Method::Identity, Method::Icp, Method::IcpPlane, Method::Fpfh, Method::Gt] {
+        let rows = crate::eval::run::evaluate(&work, &EvalOptions { method, ..EvalOptions::default() })?;
+        let path = out.join(format!("eval-{}.parquet", method.name()));
+        crate::eval::run::write_rows(&path, &rows)?;
+        println!("{}", describe_eval(&rows, &path));
+        evals.push(path);
+    }
+    let table = crate::report::table1(&evals, crate::report::Format::Md)?;
+    let table_path = out.join("table1.md");
+    crate::io::write_bytes_atomic(&table_path, table.as_bytes())?;
+    let cdf_path = out.join("cdf.png");
+    crate::report::cdf::cdf_from_evals(&evals, &cdf_path)?;
+    println!("report: Table 1 -> {}, error CDFs -> {}\n", table_path.display(), cdf_path.display());
+    print!("{table}");
+    println!("\ndemo: stage not built yet in this version: train (the network)");
     Ok(())
 }
 

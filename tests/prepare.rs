@@ -16,7 +16,15 @@ fn data(dir: &Path, frames: usize) {
 }
 
 fn opts() -> PrepareOptions {
-    PrepareOptions { size: SIZE, frames_per_file: 6, row_group: 3, ..PrepareOptions::default() }
+    // The CLI's defaults but for these two, which the kill -9 run passes as flags.
+    PrepareOptions { size: SIZE, frames_per_file: 6, ..PrepareOptions::default() }
+}
+
+/// Names of the files that differ (or exist on one side only).
+fn differing(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)]) -> Vec<String> {
+    let names: std::collections::BTreeSet<&String> = a.iter().chain(b).map(|x| &x.0).collect();
+    let get = |v: &[(String, Vec<u8>)], n: &str| v.iter().find(|x| x.0 == n).map(|x| x.1.clone());
+    names.into_iter().filter(|n| get(a, n) != get(b, n)).cloned().collect()
 }
 
 /// Every shard file's bytes, by name (markers included: they hash the files).
@@ -132,7 +140,7 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
         let s = run::run(&root, &sharded, &PrepareOptions { shard: (i, 3), ..opts() }).unwrap();
         assert_eq!(s.index_complete, i == 2, "the index completes with the last shard");
     }
-    assert_eq!(shard_bytes(&sharded), reference);
+    assert_eq!(differing(&shard_bytes(&sharded), &reference), Vec::<String>::new());
     run::merge_index(&sharded).unwrap();
     let idx = |w: &Path| std::fs::read(shards_dir(w).join(run::INDEX_FILE)).unwrap();
     assert_eq!(idx(&sharded), idx(&whole));
@@ -157,7 +165,7 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     let out = std::process::Command::new(bin).args(args).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("already done"));
-    assert_eq!(shard_bytes(&killed), reference);
+    assert_eq!(differing(&shard_bytes(&killed), &reference), Vec::<String>::new());
     // A killed run's temporaries are not left behind by the rerun.
     assert!(std::fs::read_dir(shards_dir(&killed)).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-")));
 }

@@ -1,0 +1,86 @@
+//! eval and report end to end: `gt` scores zero, `identity` scores exactly the true
+//! motion, ICP and FPFH give a Table 1 report on synthetic data and the real fixtures.
+
+use mbf_pipe::eval::metrics::{rotation_error_deg, translation_error_cm};
+use mbf_pipe::eval::run::{evaluate, write_rows, EvalOptions, Method};
+use mbf_pipe::geom::Pose;
+use mbf_pipe::pairs::{PairsOptions, Split};
+use mbf_pipe::prep::run::{self, PrepareOptions};
+use mbf_pipe::synth::{synthesize, SynthConfig};
+use std::path::Path;
+
+fn prepare_test_split(root: &Path, work: &Path, split_file: Option<std::path::PathBuf>) {
+    let pairs = PairsOptions { split_file, ..PairsOptions::default() };
+    run::run(root, work, &PrepareOptions { pairs, splits: vec![Split::Test], size: 48, ..PrepareOptions::default() }).unwrap();
+}
+
+fn eval(work: &Path, method: Method) -> Vec<mbf_pipe::eval::run::EvalRow> {
+    evaluate(work, &EvalOptions { method, ..EvalOptions::default() }).unwrap()
+}
+
+fn report(evals: &[std::path::PathBuf]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_mbf-pipe"))
+        .arg("report")
+        .args(evals)
+        .args(["--table1", "--format", "csv"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn gt_is_exact_identity_is_the_true_motion_and_baselines_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
+    let cfg = SynthConfig { scenes: 3, frames: 61, seed: 4, depth_size: (160, 120), ..SynthConfig::default() };
+    synthesize(&cfg, &root).unwrap();
+    prepare_test_split(&root, &work, None);
+    let gt = eval(&work, Method::Gt);
+    assert_eq!(gt.len(), 2, "61 frames: G = 4 strided frames -> 2 test pairs");
+    for r in &gt {
+        // arccos near 1 amplifies the 1e-8 non-orthonormality of poses printed with %.8e
+        // to ~2e-3 degrees, as in the reference's formula.
+        assert!(r.metrics.rot_err_deg < 1e-2 && r.metrics.trans_err_cm < 1e-9 && r.metrics.chamfer < 1e-9, "{:?}", r.metrics);
+        assert!(r.metrics.chamfer_mm < 1e-6);
+    }
+    for r in eval(&work, Method::Identity) {
+        assert_eq!(r.pred, Pose::identity());
+        let (rot, trans) = (rotation_error_deg(&Pose::identity(), &r.pair.gt), translation_error_cm(&Pose::identity(), &r.pair.gt));
+        assert!((r.metrics.rot_err_deg - rot).abs() < 1e-9 && (r.metrics.trans_err_cm - trans).abs() < 1e-9);
+        // Synthetic motion over 20 frames is 10-30 cm and 2-8 degrees, so identity is off by that.
+        assert!(trans > 5.0 && rot > 1.0, "{trans} cm {rot} deg");
+    }
+    let mut files = Vec::new();
+    for m in [Method::Icp, Method::IcpPlane, Method::Fpfh] {
+        let rows = eval(&work, m);
+        assert!(rows.iter().all(|r| r.metrics.rot_err_deg.is_finite() && r.fitting_ms > 0.0));
+        let p = tmp.path().join(format!("{}.parquet", m.name()));
+        write_rows(&p, &rows).unwrap();
+        files.push(p);
+    }
+    let csv = report(&files);
+    for m in ["icp,", "icp-plane,", "fpfh,", "Ours,ScanNet,paper"] {
+        assert!(csv.lines().any(|l| l.starts_with(m)), "no `{m}` row in\n{csv}");
+    }
+}
+
+#[test]
+fn real_fixture_pairs_register_end_to_end() {
+    let Some(root) = mbf_pipe::shared::shared_path("fixtures/3dmatch") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let work = tmp.path().join("work");
+    let split = tmp.path().join("split.txt");
+    std::fs::write(&split, "TEST, sun3d-studyroom-demo\n").unwrap();
+    prepare_test_split(&root, &work, Some(split));
+    let mut files = Vec::new();
+    for m in [Method::Identity, Method::IcpPlane, Method::Fpfh] {
+        let rows = eval(&work, m);
+        assert_eq!(rows.len(), 1);
+        let p = tmp.path().join(format!("{}.parquet", m.name()));
+        write_rows(&p, &rows).unwrap();
+        files.push(p);
+    }
+    let csv = report(&files);
+    assert_eq!(csv.lines().filter(|l| l.contains(",measured,")).count(), 3, "{csv}");
+}
