@@ -168,4 +168,12 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     assert_eq!(differing(&shard_bytes(&killed), &reference), Vec::<String>::new());
     // A killed run's temporaries are not left behind by the rerun.
     assert!(std::fs::read_dir(shards_dir(&killed)).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-")));
+
+    // A changed input file redoes exactly the unit that reads it.
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let depth = root.join("scene0001_00/seq-01/frame-000020.depth.png");
+    std::fs::write(&depth, std::fs::read(&depth).unwrap()).unwrap();
+    let s = run::run(&root, &whole, &opts()).unwrap();
+    assert_eq!((s.files_written, s.files_skipped), (1, s.files_total - 1));
+    assert_eq!(differing(&shard_bytes(&whole), &reference), Vec::<String>::new(), "same content, same bytes");
 }

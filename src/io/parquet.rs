@@ -87,14 +87,16 @@ fn pq_err(path: &Path, e: impl std::fmt::Display) -> Error {
 
 fn props(row_group: usize) -> WriterProperties {
     WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")))
+        // Level 1: the shards' bulk (coordinates, indices) gains little from higher levels,
+        // and compression is on prepare's critical path.
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")))
         .set_max_row_group_row_count(Some(row_group.max(1)))
         // Point coordinates and indices are nearly all distinct: dictionaries only cost time.
         .set_dictionary_enabled(false)
         .build()
 }
 
-/// Writes one table (zstd, row groups of `row_group` rows) through a temporary file.
+/// Writes one table (zstd level 1, row groups of `row_group` rows) through a temporary file.
 pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result<()> {
     let mut w = StreamingWriter::create(path, batch.schema(), row_group)?;
     w.write(batch)?;

@@ -2,7 +2,7 @@
 //! [`PreparedFrame`]): 128x128 RGB and completed depth, K, the image point pyramid,
 //! the geometric point levels and every neighbour / cross-modal index table.
 
-use super::neighbors::{knn_within, radius_table, IndexTable};
+use super::neighbors::{knn_within, radius_counts, radius_table, IndexTable};
 use super::{grid, pyramid, resize};
 use crate::depth::{complete_depth, CompletionConfig};
 use crate::geom::{Intrinsics, Pose};
@@ -89,8 +89,6 @@ pub struct PreparedFrame {
     pub p2i: Vec<IndexTable>,
     /// i2p[l]: level-l points -> up to k_v2g nearest image points of scale l within r_l.
     pub i2p: Vec<IndexTable>,
-    /// Untruncated conv-neighbour counts per level (for limit calibration; not stored).
-    pub conv_counts: Vec<Vec<u32>>,
 }
 
 /// Completed depth at the native size (negative values cleared unless asked to keep).
@@ -102,9 +100,16 @@ pub fn completed_depth(frame: &LoadedFrame, cfg: &PrepConfig) -> crate::image::D
     d
 }
 
-pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> PreparedFrame {
+/// The network-size depth, its K, the image point pyramid and the geometric levels.
+struct Geometry {
+    depth: crate::image::DepthMap,
+    k: Intrinsics,
+    img_pts: Vec<Vec<[f32; 3]>>,
+    pts: Vec<Vec<[f32; 3]>>,
+}
+
+fn geometry(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> Geometry {
     let size = cfg.size;
-    let rgb = resize::resize_rgb(&frame.rgb, size as u32).into_raw();
     let depth = resize::crop_resize_depth(&completed_depth(frame, cfg), size);
     let k = match cfg.intrinsics {
         IntrinsicsSource::Depth => resize::adjust_intrinsics(&rec.depth_k, rec.depth_size.0, rec.depth_size.1, size as u32),
@@ -120,14 +125,23 @@ pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -
         let next = grid::grid_subsample(pts.last().expect("level 0 exists"), dl);
         pts.push(next);
     }
+    Geometry { depth, k, img_pts, pts }
+}
+
+/// Untruncated conv-neighbour counts per level, for [`calibrate_limits`].
+pub fn conv_counts(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> Vec<Vec<u32>> {
+    let g = geometry(rec, frame, cfg);
+    (0..LEVELS).map(|l| radius_counts(&g.pts[l], &g.pts[l], cfg.radii[l])).collect()
+}
+
+pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> PreparedFrame {
+    let rgb = resize::resize_rgb(&frame.rgb, cfg.size as u32).into_raw();
+    let Geometry { depth, k, img_pts, pts } = geometry(rec, frame, cfg);
     let mut conv = Vec::new();
-    let mut conv_counts = Vec::new();
     let (mut pool, mut up, mut p2i, mut i2p) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for l in 0..LEVELS {
         let r = cfg.radii[l];
-        let (t, c) = radius_table(&pts[l], &pts[l], r, cfg.limits[l]);
-        conv.push(t);
-        conv_counts.push(c);
+        conv.push(radius_table(&pts[l], &pts[l], r, cfg.limits[l]).0);
         if l + 1 < LEVELS {
             pool.push(radius_table(&pts[l], &pts[l + 1], r, cfg.limits[l]).0);
             up.push(knn_within(&pts[l + 1], &pts[l], 2.0 * r, 1));
@@ -151,7 +165,6 @@ pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -
         up,
         p2i,
         i2p,
-        conv_counts,
     }
 }
 

@@ -28,6 +28,17 @@ const REHASH: [(usize, usize); 15] = [
     (172934, 351061),
 ];
 
+/// Links `node` right after `before` (a node, or the before-begin sentinel).
+fn link_after(next: &mut [usize], head: &mut usize, before: usize, node: usize) {
+    if before == BEFORE {
+        next[node] = *head;
+        *head = node;
+    } else {
+        next[node] = next[before];
+        next[before] = node;
+    }
+}
+
 /// The node order of a libstdc++ `unordered_map<size_t, _>` (identity hash) after
 /// inserting `keys` (distinct, in first-appearance order): a singly linked list with
 /// buckets pointing at the node before their first element.
@@ -35,7 +46,6 @@ fn libstdcxx_order(keys: &[u64]) -> Vec<usize> {
     let mut next = vec![NIL; keys.len()];
     let mut head = NIL;
     let mut buckets: Vec<usize> = vec![NIL; 1];
-    let get = |next: &Vec<usize>, head: usize, x: usize| if x == BEFORE { head } else { next[x] };
     for (n, &key) in keys.iter().enumerate() {
         if let Some(&(_, count)) = REHASH.iter().find(|(size, _)| *size == n + 1) {
             let mut nb = vec![NIL; count];
@@ -54,13 +64,7 @@ fn libstdcxx_order(keys: &[u64]) -> Vec<usize> {
                     }
                     front_bucket = b;
                 } else {
-                    let before = nb[b];
-                    next[p] = get(&next, head, before);
-                    if before == BEFORE {
-                        head = p;
-                    } else {
-                        next[before] = p;
-                    }
+                    link_after(&mut next, &mut head, nb[b], p);
                 }
                 p = following;
             }
@@ -69,13 +73,7 @@ fn libstdcxx_order(keys: &[u64]) -> Vec<usize> {
         let count = buckets.len() as u64;
         let b = (key % count) as usize;
         if buckets[b] != NIL {
-            let before = buckets[b];
-            next[n] = get(&next, head, before);
-            if before == BEFORE {
-                head = n;
-            } else {
-                next[before] = n;
-            }
+            link_after(&mut next, &mut head, buckets[b], n);
         } else {
             next[n] = head;
             if head != NIL {

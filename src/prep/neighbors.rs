@@ -177,9 +177,22 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
     (idx, counts)
 }
 
+/// How many supports lie strictly within r of each query (for limit calibration).
+pub fn radius_counts(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32) -> Vec<u32> {
+    let grid = CellGrid::new(supports, r);
+    queries
+        .par_iter()
+        .map_init(Vec::new, |buf, q| {
+            buf.clear();
+            grid.within(q, r, buf);
+            buf.len() as u32
+        })
+        .collect()
+}
+
 /// Radius neighbours of every query, truncated to `limit` columns; the table has
 /// min(limit, largest count) columns, as the reference. Also returns the untruncated
-/// counts (for limit calibration).
+/// counts.
 pub fn radius_table(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: usize) -> (IndexTable, Vec<u32>) {
     let keep = limit.min(supports.len());
     let (idx, counts) = search(supports, queries, r, keep);

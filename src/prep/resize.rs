@@ -182,7 +182,8 @@ mod tests {
     #[test]
     fn nearest_index_rule() {
         // 640x480 -> columns 80..560, then index floor(i * 3.75).
-        let d = DepthMap { width: 640, height: 480, data: (0..640 * 480).map(|i| i as f32).collect() };
+        let d =
+            DepthMap { width: 640, height: 480, data: (0..640 * 480).map(|i| i as f32).collect() };
         let out = crop_resize_depth(&d, 128);
         assert_eq!((out.width, out.height), (128, 128));
         for (y, x) in [(0, 0), (1, 1), (3, 7), (127, 127)] {
@@ -207,7 +208,13 @@ mod tests {
 
     #[test]
     fn normalisation_maps_to_minus_one_one() {
-        let img = RgbImage::from_fn(2, 1, |x, _| if x == 0 { image::Rgb([0, 255, 51]) } else { image::Rgb([255, 0, 102]) });
+        let img = RgbImage::from_fn(2, 1, |x, _| {
+            if x == 0 {
+                image::Rgb([0, 255, 51])
+            } else {
+                image::Rgb([255, 0, 102])
+            }
+        });
         let v = normalize_rgb(&img);
         assert_eq!(v[..2], [-1.0, 1.0]); // channel 0 of both pixels
         assert_eq!(v[2..4], [1.0, -1.0]);

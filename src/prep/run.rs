@@ -7,7 +7,7 @@
 //! gets a `.done` marker (frames, size, hash, settings): a rerun skips units with a
 //! valid marker and redoes the rest. The index is built from the markers.
 
-use super::frame::{calibrate_limits, prepare_frame, IntrinsicsSource, PrepConfig, LEVELS};
+use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSource, PrepConfig, LEVELS};
 use super::shard;
 use crate::error::{Error, Result};
 use crate::ingest::{self, load, Dataset, FrameRecord, Reject};
@@ -71,6 +71,8 @@ pub struct Marker {
     pub bytes: u64,
     pub fnv64: String,
     pub settings: String,
+    /// Fingerprint of the unit's input files (paths, sizes, mtimes): changed data is redone.
+    pub inputs: String,
     /// (scene, frame_id) per row, in row order.
     pub frames: Vec<(String, i64)>,
     pub rejects: Vec<(String, i64, String)>,
@@ -89,11 +91,31 @@ fn marker_path(dir: &Path, file: &str) -> PathBuf {
     dir.join(format!("{file}.done"))
 }
 
-/// A marker whose file still has the recorded size and hash.
-fn valid_marker(dir: &Path, file: &str, settings: &str) -> Option<Marker> {
+/// A marker whose file still has the recorded size and hash, made with these settings
+/// from these inputs (None for either skips that check).
+fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&str>) -> Option<Marker> {
     let m: Marker = crate::io::read_json(&marker_path(dir, file)).ok()?;
     let bytes = std::fs::read(dir.join(file)).ok()?;
-    (m.settings == settings && m.bytes == bytes.len() as u64 && m.fnv64 == fnv64(&bytes)).then_some(m)
+    let same = |want: Option<&str>, got: &str| want.is_none_or(|w| w == got);
+    (same(settings, &m.settings) && same(inputs, &m.inputs) && m.bytes == bytes.len() as u64 && m.fnv64 == fnv64(&bytes))
+        .then_some(m)
+}
+
+/// Paths, sizes and mtimes of the files a unit reads.
+fn unit_inputs(u: &Unit, frames: &[FrameRecord]) -> String {
+    let mut text = String::new();
+    for &r in &u.rows {
+        let paths: Vec<&Path> = match &frames[r].source {
+            ingest::FrameSource::Files { color, depth, pose } => vec![color, depth, pose],
+            ingest::FrameSource::Sens { file, .. } => vec![file],
+        };
+        for p in paths {
+            let meta = std::fs::metadata(p).ok();
+            let mtime = meta.as_ref().and_then(|m| m.modified().ok()).and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            text.push_str(&format!("{}|{:?}|{:?}\n", p.display(), meta.map(|m| m.len()), mtime));
+        }
+    }
+    fnv64(text.as_bytes())
 }
 
 fn units(frames: &[FrameRecord], used: &BTreeMap<Split, BTreeSet<usize>>, per_file: usize) -> Vec<Unit> {
@@ -155,12 +177,10 @@ fn settings_for(
     let calibrated = match first_train.and_then(|p| Some((p.row0?, p.row1?))) {
         Some((a, b)) => {
             let d = frames[a].dataset;
-            let mut cfg = base(d);
-            cfg.limits = [usize::MAX; LEVELS];
+            let cfg = base(d);
             let mut counts = vec![Vec::new(); LEVELS];
             for r in [a, b] {
-                let f = prepare_frame(&frames[r], &load::load_frame(&frames[r])?, &cfg);
-                for (l, c) in f.conv_counts.into_iter().enumerate() {
+                for (l, c) in conv_counts(&frames[r], &load::load_frame(&frames[r])?, &cfg).into_iter().enumerate() {
                     counts[l].extend(c);
                 }
             }
@@ -215,7 +235,10 @@ pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSum
     crate::io::write_json_atomic(&dir.join(PLAN_FILE), &plan)?;
     let todo: Vec<&&Unit> = mine
         .iter()
-        .filter(|u| valid_marker(&dir, &u.file, &settings_key(u.split, frames[u.rows[0]].dataset)).is_none())
+        .filter(|u| {
+            let settings = settings_key(u.split, frames[u.rows[0]].dataset);
+            valid_marker(&dir, &u.file, Some(&settings), Some(&unit_inputs(u, &frames))).is_none()
+        })
         .collect();
     let progress = crate::progress::bar(todo.iter().map(|u| u.rows.len() as u64).sum(), "prepare");
     let mut frames_written = 0;
@@ -263,11 +286,22 @@ fn write_unit(
     let mut writer: Option<StreamingWriter> = None;
     let mut done = Vec::new();
     let mut rejects = Vec::new();
+    let mut pending: Option<arrow::record_batch::RecordBatch> = None;
+    let write = |w: &mut Option<StreamingWriter>, batch: arrow::record_batch::RecordBatch| -> Result<()> {
+        if w.is_none() {
+            *w = Some(StreamingWriter::create(&path, batch.schema(), row_group)?);
+        }
+        w.as_mut().expect("created").write(&batch)
+    };
     for chunk in u.rows.chunks(row_group.max(1)) {
-        let results: Vec<_> = chunk
-            .par_iter()
-            .map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg)))
-            .collect();
+        // Compression of the previous row group overlaps the next group's compute.
+        let (results, wrote) = rayon::join(
+            || -> Vec<_> {
+                chunk.par_iter().map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg))).collect()
+            },
+            || pending.take().map(|b| write(&mut writer, b)).transpose(),
+        );
+        wrote?;
         let mut ok = Vec::new();
         for (&r, res) in chunk.iter().zip(results) {
             progress.inc(1);
@@ -276,15 +310,13 @@ fn write_unit(
                 Err(e) => rejects.push((frames[r].scene.clone(), frames[r].frame_id, e.to_string())),
             }
         }
-        if ok.is_empty() {
-            continue;
+        if !ok.is_empty() {
+            pending = Some(shard::to_batch(&ok)?);
+            done.extend(ok.into_iter().map(|p| (p.scene, p.frame_id)));
         }
-        let batch = shard::to_batch(&ok)?;
-        if writer.is_none() {
-            writer = Some(StreamingWriter::create(&path, batch.schema(), row_group)?);
-        }
-        writer.as_mut().expect("created").write(&batch)?;
-        done.extend(ok.into_iter().map(|p| (p.scene, p.frame_id)));
+    }
+    if let Some(b) = pending {
+        write(&mut writer, b)?;
     }
     match writer {
         Some(w) => w.finish()?,
@@ -298,6 +330,7 @@ fn write_unit(
         bytes: bytes.len() as u64,
         fnv64: fnv64(&bytes),
         settings,
+        inputs: unit_inputs(u, frames),
         frames: done,
         rejects,
     };
@@ -366,15 +399,8 @@ pub fn verify(work: &Path) -> Result<String> {
     }
     let mut problems = Vec::new();
     for (file, entries) in &by_file {
-        let m: Marker = match crate::io::read_json(&marker_path(&dir, file)) {
-            Ok(m) => m,
-            Err(e) => {
-                problems.push(e.to_string());
-                continue;
-            }
-        };
-        if valid_marker(&dir, file, &m.settings).is_none() {
-            problems.push(format!("{}: size or hash differs from its marker", dir.join(file).display()));
+        if valid_marker(&dir, file, None, None).is_none() {
+            problems.push(format!("{}: no marker, or size or hash differs from it", dir.join(file).display()));
             continue;
         }
         let t = read_table(&dir.join(file))?;

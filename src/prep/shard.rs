@@ -120,7 +120,6 @@ pub fn from_table(t: &Table) -> Result<Vec<PreparedFrame>> {
             up: built.next().expect("up"),
             p2i: built.next().expect("p2i"),
             i2p: built.next().expect("i2p"),
-            conv_counts: Vec::new(),
         });
     }
     Ok(out)
