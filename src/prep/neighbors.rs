@@ -4,7 +4,7 @@
 //! r², as the reference's nanoflann search. Order: by distance, ties by support index
 //! (canonical; the reference's unstable sort orders ties arbitrarily, docs/FORMATS.md).
 //!
-//! The search is a dense cell grid with cell = r/2 (points sorted by cell, x fastest): a
+//! The search is a dense cell grid with cell = r (points sorted by cell, x fastest): a
 //! query scans, for each (y, z) cell row that can hold points within r, the one
 //! contiguous run of cells overlapping [x - r, x + r]. On 128x128 RGB-D clouds this is
 //! several times faster than KD-tree radius queries (docs/BENCHMARKS.md), and exact.
@@ -46,8 +46,9 @@ pub struct CellGrid {
 
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
 const MAX_DIM: usize = 512;
-/// Cells per radius: smaller cells scan less empty volume per query.
-const SUB: f32 = 2.0;
+/// Cells per radius. Halving the cells scans less volume but more, shorter runs; on
+/// 128x128 clouds that was not faster (docs/BENCHMARKS.md).
+const SUB: f32 = 1.0;
 
 impl CellGrid {
     pub fn new(points: &[[f32; 3]], r: f32) -> Self {
@@ -156,6 +157,12 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
                 buf.clear();
                 grid.within(q, r, buf);
                 let n = buf.len();
+                if keep == 1 {
+                    // Nearest only: a min over the packed keys is the (distance, index) order.
+                    idx.push(buf.iter().min().map_or(shadow, |&k| (k & 0xffff_ffff) as i32));
+                    counts.push(n as u32);
+                    continue;
+                }
                 if n > keep {
                     buf.select_nth_unstable(keep);
                     buf.truncate(keep);

@@ -25,7 +25,7 @@ fn coeffs(in_size: u32, out_size: u32) -> Vec<(usize, Vec<i32>)> {
     (0..out_size)
         .map(|xx| {
             let center = (xx as f64 + 0.5) * scale;
-            // C casts truncate; both bounds are non-negative before clamping.
+            // C's (int) truncates towards zero like `as`; a negative start clamps to 0 anyway.
             let xmin = ((center - support + 0.5) as i64).max(0) as usize;
             let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
             let w: Vec<f64> =
@@ -50,21 +50,27 @@ fn clip8(acc: i32) -> u8 {
 
 /// One Pillow 8-bit pass along x (`horizontal`) or y, to `taps.len()` samples on that axis.
 fn resample_axis(src: &RgbImage, taps: &[(usize, Vec<i32>)], horizontal: bool) -> RgbImage {
-    let (w, h) = src.dimensions();
-    let n = taps.len() as u32;
+    let (w, h) = (src.width() as usize, src.height() as usize);
+    let n = taps.len();
     let (ow, oh) = if horizontal { (n, h) } else { (w, n) };
-    RgbImage::from_fn(ow, oh, |x, y| {
-        let (start, k) = &taps[if horizontal { x } else { y } as usize];
+    // Bytes between consecutive samples along the axis.
+    let step = if horizontal { 3 } else { 3 * w };
+    let raw = src.as_raw();
+    let mut out = vec![0u8; 3 * ow * oh];
+    for (i, px) in out.chunks_exact_mut(3).enumerate() {
+        let (x, y) = (i % ow, i / ow);
+        let (start, k) = &taps[if horizontal { x } else { y }];
+        let first = if horizontal { 3 * (y * w + start) } else { 3 * (start * w + x) };
         let mut acc = [1i32 << (PRECISION_BITS - 1); 3];
-        for (i, &kw) in k.iter().enumerate() {
-            let s = (start + i) as u32;
-            let p = if horizontal { src.get_pixel(s, y) } else { src.get_pixel(x, s) };
-            for (a, &v) in acc.iter_mut().zip(&p.0) {
+        for (t, &kw) in k.iter().enumerate() {
+            let p = &raw[first + t * step..][..3];
+            for (a, &v) in acc.iter_mut().zip(p) {
                 *a += v as i32 * kw;
             }
         }
-        image::Rgb(acc.map(clip8))
-    })
+        px.copy_from_slice(&acc.map(clip8));
+    }
+    RgbImage::from_raw(ow as u32, oh as u32, out).expect("buffer matches the size")
 }
 
 /// Pillow `Image.resize((w, h), BILINEAR)` on RGB: horizontal pass, then vertical, each
