@@ -83,21 +83,30 @@ fn bench_prepare(frames: usize) -> Result<String> {
                 pts.push(n);
             }
         });
-        time("conv + pool tables", &mut || {
+        let r = cfg.radii;
+        time("conv tables (3 levels)", &mut || {
             for l in 0..3 {
-                std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l], cfg.radii[l], cfg.limits[l]));
-                if l < 2 {
-                    std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l + 1], cfg.radii[l], cfg.limits[l]));
-                }
+                std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l], r[l], cfg.limits[l]));
             }
         });
-        time("up + p2i + i2p tables", &mut || {
+        time("pool tables (2 levels)", &mut || {
+            for l in 0..2 {
+                std::hint::black_box(neighbors::radius_table(&pts[l], &pts[l + 1], r[l], cfg.limits[l]));
+            }
+        });
+        time("up tables (2 levels)", &mut || {
+            for l in 0..2 {
+                std::hint::black_box(neighbors::knn_within(&pts[l + 1], &pts[l], 2.0 * r[l], 1));
+            }
+        });
+        time("p2i tables (3 scales)", &mut || {
             for l in 0..3 {
-                if l < 2 {
-                    std::hint::black_box(neighbors::knn_within(&pts[l + 1], &pts[l], 2.0 * cfg.radii[l], 1));
-                }
-                std::hint::black_box(neighbors::knn_within(&pts[l], &img[l], cfg.radii[l], 1));
-                std::hint::black_box(neighbors::knn_within(&img[l], &pts[l], cfg.radii[l], cfg.k_v2g));
+                std::hint::black_box(neighbors::knn_within(&pts[l], &img[l], r[l], 1));
+            }
+        });
+        time("i2p tables (3 scales, k 32)", &mut || {
+            for l in 0..3 {
+                std::hint::black_box(neighbors::knn_within(&img[l], &pts[l], r[l], cfg.k_v2g));
             }
         });
         time("prepare_frame (all steps, no I/O)", &mut || {

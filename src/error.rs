@@ -25,9 +25,10 @@ impl Error {
     /// The file this error is about, where there is one.
     pub fn path(&self) -> Option<&std::path::Path> {
         match self {
-            Error::Io { path, .. } | Error::Image { path, .. } | Error::Format { path, .. } | Error::Parquet { path, .. } => {
-                Some(path)
-            }
+            Error::Io { path, .. }
+            | Error::Image { path, .. }
+            | Error::Format { path, .. }
+            | Error::Parquet { path, .. } => Some(path),
             Error::Invalid(_) => None,
         }
     }

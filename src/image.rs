@@ -16,10 +16,7 @@ impl DepthMap {
     /// From raw sensor units (e.g. millimetres) with `scale` units per metre.
     /// Both 0 and 65535 mean "no measurement" in real data (7-Scenes stores 65535).
     pub fn from_u16(width: usize, height: usize, raw: &[u16], scale: f32) -> Self {
-        let data = raw
-            .iter()
-            .map(|&v| if v == 0 || v == u16::MAX { 0.0 } else { v as f32 / scale })
-            .collect();
+        let data = raw.iter().map(|&v| if v == 0 || v == u16::MAX { 0.0 } else { v as f32 / scale }).collect();
         DepthMap { width, height, data }
     }
 

@@ -2,16 +2,20 @@
 //! function per subcommand.
 
 use clap::{Parser, Subcommand};
-use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
 use mbf_pipe::eval::run::{EvalOptions, Method};
+use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
 use mbf_pipe::pairs::{PairsOptions, ScanNetSplits, Split};
-use mbf_pipe::report::Format;
 use mbf_pipe::prep::{self, frame::IntrinsicsSource, run::PrepareOptions};
+use mbf_pipe::report::Format;
 use mbf_pipe::synth::{SynthConfig, SynthLayout};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "mbf-pipe", version, about = "PointMBF reproduction: RGB-D data -> shards -> model -> registration tables")]
+#[command(
+    name = "mbf-pipe",
+    version,
+    about = "PointMBF reproduction: RGB-D data -> shards -> model -> registration tables"
+)]
 struct Cli {
     /// Worker threads (default: all cores).
     #[arg(long, global = true)]
@@ -163,9 +167,7 @@ enum Cmd {
         cdf: Option<PathBuf>,
     },
     /// Run a scheduled reproduction described by a pipelines/*.toml file.
-    Run {
-        config: PathBuf,
-    },
+    Run { config: PathBuf },
     /// Every built stage on freshly synthesised data: synth, ingest, pairs, prepare, eval, report.
     Demo {
         #[arg(long, default_value = "demo-work")]
@@ -247,11 +249,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             if let Some(work) = merge_index {
                 let n = prep::run::merge_index(&work)?;
-                println!("prepare: index of {n} frames -> {}", prep::run::shards_dir(&work).join(prep::run::INDEX_FILE).display());
+                println!(
+                    "prepare: index of {n} frames -> {}",
+                    prep::run::shards_dir(&work).join(prep::run::INDEX_FILE).display()
+                );
             } else if verify {
                 println!("{}", prep::run::verify(&out)?);
             } else {
-                let root = data_root.ok_or_else(|| anyhow::anyhow!("prepare needs DATA_ROOT (or --verify / --merge-index)"))?;
+                let root = data_root
+                    .ok_or_else(|| anyhow::anyhow!("prepare needs DATA_ROOT (or --verify / --merge-index)"))?;
                 let opts = PrepareOptions {
                     pairs: pairs.options(dataset),
                     splits,

@@ -2,9 +2,9 @@
 //! file call the same library functions as the individual subcommands.
 
 use crate::error::{Error, Result};
+use crate::eval::run::{EvalOptions, Method};
 use crate::ingest::{DatasetChoice, IngestOptions, IngestSummary};
 use crate::pairs::{PairsOptions, PairsSummary, ScanNetSplits};
-use crate::eval::run::{EvalOptions, Method};
 use crate::prep::run::PrepareOptions;
 use crate::synth::{SynthConfig, SynthLayout};
 use std::path::{Path, PathBuf};
@@ -49,7 +49,8 @@ pub fn describe_prepare(s: &crate::prep::run::PrepareSummary, work: &Path) -> St
 pub fn describe_eval(rows: &[crate::eval::run::EvalRow], out: &Path) -> String {
     let metrics: Vec<_> = rows.iter().map(|r| r.metrics).collect();
     let t = crate::eval::summary::Table1Row::from_metrics(&metrics);
-    let ms = rows.iter().map(|r| r.features_ms + r.correspondences_ms + r.fitting_ms).sum::<f64>() / rows.len().max(1) as f64;
+    let ms = rows.iter().map(|r| r.features_ms + r.correspondences_ms + r.fitting_ms).sum::<f64>()
+        / rows.len().max(1) as f64;
     format!(
         "eval {}: {} pairs, rotation acc@5 {:.1} % (median {:.2} deg), translation acc@5 {:.1} % (median {:.2} cm), chamfer median {:.3}; {:.0} ms/pair -> {}",
         rows.first().map(|r| r.method.as_str()).unwrap_or("-"),
@@ -142,13 +143,24 @@ pub fn run_config(path: &Path) -> Result<()> {
     for stage in &cfg.stages {
         match stage.as_str() {
             "synth" => {
-                let s = cfg.synth.as_ref().ok_or_else(|| Error::format(path, "stage `synth` needs a [synth] section"))?;
-                let sc = SynthConfig { layout: s.layout, scenes: s.scenes, frames: s.frames, seed: s.seed, ..SynthConfig::default() };
+                let s =
+                    cfg.synth.as_ref().ok_or_else(|| Error::format(path, "stage `synth` needs a [synth] section"))?;
+                let sc = SynthConfig {
+                    layout: s.layout,
+                    scenes: s.scenes,
+                    frames: s.frames,
+                    seed: s.seed,
+                    ..SynthConfig::default()
+                };
                 let out = crate::synth::synthesize(&sc, &cfg.data_root)?;
                 println!("synth: {} scenes, {} frames -> {}", out.scenes.len(), out.frames_written, out.out.display());
             }
-            "ingest" => println!("{}", describe_ingest(&crate::ingest::run(&cfg.data_root, &cfg.work, &ingest)?, &cfg.work)),
-            "pairs" => println!("{}", describe_pairs(&crate::pairs::run(&cfg.data_root, &cfg.work, &pairs)?, &cfg.work)),
+            "ingest" => {
+                println!("{}", describe_ingest(&crate::ingest::run(&cfg.data_root, &cfg.work, &ingest)?, &cfg.work))
+            }
+            "pairs" => {
+                println!("{}", describe_pairs(&crate::pairs::run(&cfg.data_root, &cfg.work, &pairs)?, &cfg.work))
+            }
             "prepare" => {
                 let p = &cfg.prepare;
                 let opts = PrepareOptions {

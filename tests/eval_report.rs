@@ -11,7 +11,8 @@ use std::path::Path;
 
 fn prepare_test_split(root: &Path, work: &Path, split_file: Option<std::path::PathBuf>) {
     let pairs = PairsOptions { split_file, ..PairsOptions::default() };
-    run::run(root, work, &PrepareOptions { pairs, splits: vec![Split::Test], size: 48, ..PrepareOptions::default() }).unwrap();
+    run::run(root, work, &PrepareOptions { pairs, splits: vec![Split::Test], size: 48, ..PrepareOptions::default() })
+        .unwrap();
 }
 
 fn eval(work: &Path, method: Method) -> Vec<mbf_pipe::eval::run::EvalRow> {
@@ -41,12 +42,17 @@ fn gt_is_exact_identity_is_the_true_motion_and_baselines_report() {
     for r in &gt {
         // arccos near 1 amplifies the 1e-8 non-orthonormality of poses printed with %.8e
         // to ~2e-3 degrees, as in the reference's formula.
-        assert!(r.metrics.rot_err_deg < 1e-2 && r.metrics.trans_err_cm < 1e-9 && r.metrics.chamfer < 1e-9, "{:?}", r.metrics);
+        assert!(
+            r.metrics.rot_err_deg < 1e-2 && r.metrics.trans_err_cm < 1e-9 && r.metrics.chamfer < 1e-9,
+            "{:?}",
+            r.metrics
+        );
         assert!(r.metrics.chamfer_mm < 1e-6);
     }
     for r in eval(&work, Method::Identity) {
         assert_eq!(r.pred, Pose::identity());
-        let (rot, trans) = (rotation_error_deg(&Pose::identity(), &r.pair.gt), translation_error_cm(&Pose::identity(), &r.pair.gt));
+        let (rot, trans) =
+            (rotation_error_deg(&Pose::identity(), &r.pair.gt), translation_error_cm(&Pose::identity(), &r.pair.gt));
         assert!((r.metrics.rot_err_deg - rot).abs() < 1e-9 && (r.metrics.trans_err_cm - trans).abs() < 1e-9);
         // Synthetic motion over 20 frames is 10-30 cm and 2-8 degrees, so identity is off by that.
         assert!(trans > 5.0 && rot > 1.0, "{trans} cm {rot} deg");

@@ -25,7 +25,8 @@ fn image_point_pyramid_and_level0_points() {
         for (l, level) in pyr.iter().enumerate() {
             let want = g.points(&format!("data.img_pts_{v}_l{l}")).unwrap();
             assert_eq!(level.len(), want.len());
-            let err = level.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |c| (a[c] - b[c]).abs())).fold(0.0, f32::max);
+            let err =
+                level.iter().zip(&want).flat_map(|(a, b)| (0..3).map(move |c| (a[c] - b[c]).abs())).fold(0.0, f32::max);
             assert!(err < 2e-6, "view {v} level {l}: max error {err}");
         }
         level0.extend(pyramid::filter_holes(&pyr[0]));

@@ -46,11 +46,7 @@ fn raw_depth(st: &SafeTensors, v: usize) -> DepthMap {
     let (shape, mm) = read::<i32>(st, &format!("raw.depth_u16_{v}"));
     // The reference divides the uint16 millimetres by 1000: one correctly rounded division,
     // whether done in float32 or in float64 and then rounded.
-    DepthMap {
-        width: shape[1],
-        height: shape[0],
-        data: mm.iter().map(|&d| d as f32 / 1000.0).collect(),
-    }
+    DepthMap { width: shape[1], height: shape[0], data: mm.iter().map(|&d| d as f32 / 1000.0).collect() }
 }
 
 fn rgb(st: &SafeTensors, name: &str) -> image::RgbImage {
@@ -110,11 +106,7 @@ fn depth_chain_matches_reference() {
         let (shape, completed) = read::<f32>(&st, &format!("completed.depth_m_{v}"));
         // The reference resizes millimetres: x1000, crop, nearest, /1000 (float32).
         let chain = |metres: &[f32]| -> Vec<f32> {
-            let mm = DepthMap {
-                width: shape[1],
-                height: shape[0],
-                data: metres.iter().map(|d| d * 1000.0).collect(),
-            };
+            let mm = DepthMap { width: shape[1], height: shape[0], data: metres.iter().map(|d| d * 1000.0).collect() };
             crop_resize_depth(&mm, 128).data.iter().map(|d| d / 1000.0).collect()
         };
         // Crop + index rule alone, on the reference's own completion: bit-exact.
@@ -133,12 +125,8 @@ fn colour_resize_and_normalisation_match_reference() {
     for v in 0..2 {
         let want = rgb(&st, &format!("item.rgb_resized_u8_{v}"));
         let got = resize_rgb(&rgb(&st, &format!("raw.rgb_u8_{v}")), 128);
-        let diff: Vec<i32> = got
-            .as_raw()
-            .iter()
-            .zip(want.as_raw())
-            .map(|(&a, &b)| (a as i32 - b as i32).abs())
-            .collect();
+        let diff: Vec<i32> =
+            got.as_raw().iter().zip(want.as_raw()).map(|(&a, &b)| (a as i32 - b as i32).abs()).collect();
         let max = diff.iter().copied().max().unwrap();
         let off = diff.iter().filter(|&&d| d != 0).count();
         eprintln!("view {v}: resized rgb max |diff| {max}, {off}/{} values differ", diff.len());

@@ -120,7 +120,10 @@ fn bad_input_becomes_reject_rows_and_the_run_finishes() {
     let s = ingest::run(&data, &work, &IngestOptions::default()).unwrap();
     let rejects = table::read_rejects(&work.join(ingest::REJECTS_FILE)).unwrap();
     let find = |needle: &str, reason: &str| {
-        rejects.iter().find(|r| r.path.contains(needle) && r.reason.contains(reason)).unwrap_or_else(|| panic!("no reject for {needle} / {reason}: {rejects:#?}"))
+        rejects
+            .iter()
+            .find(|r| r.path.contains(needle) && r.reason.contains(reason))
+            .unwrap_or_else(|| panic!("no reject for {needle} / {reason}: {rejects:#?}"))
     };
     assert_eq!(find("frame-000003.color.png", "decode").frame, Some(3));
     assert_eq!(find("frame-000004.pose.txt", "non-finite").frame, Some(4));
@@ -187,7 +190,8 @@ fn real_sun3d_fixture_ingests_and_pairs_reproject() {
             if z == 0.0 {
                 continue;
             }
-            let x0 = nalgebra::Vector4::new((u as f64 + 0.5 - k.cx) / k.fx * z, (v as f64 + 0.5 - k.cy) / k.fy * z, z, 1.0);
+            let x0 =
+                nalgebra::Vector4::new((u as f64 + 0.5 - k.cx) / k.fx * z, (v as f64 + 0.5 - k.cy) / k.fy * z, z, 1.0);
             let x1 = p.gt * x0;
             let (u1, v1) = (k.fx * x1.x / x1.z + k.cx, k.fy * x1.y / x1.z + k.cy);
             if u1 < 0.0 || v1 < 0.0 || u1 >= 640.0 || v1 >= 480.0 {

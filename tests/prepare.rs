@@ -11,7 +11,14 @@ use std::sync::Arc;
 const SIZE: usize = 48;
 
 fn data(dir: &Path, frames: usize) {
-    let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 3, frames, seed: 11, depth_size: (160, 120), ..SynthConfig::default() };
+    let cfg = SynthConfig {
+        layout: SynthLayout::ThreeDMatch,
+        scenes: 3,
+        frames,
+        seed: 11,
+        depth_size: (160, 120),
+        ..SynthConfig::default()
+    };
     synthesize(&cfg, dir).unwrap();
 }
 
@@ -75,7 +82,8 @@ fn tables_match_brute_force_and_reader_round_trips() {
             for (i, q) in pts.iter().enumerate() {
                 // Conv neighbours: exactly the brute-force order (canonical ties), truncated.
                 let b = brute(pts, q, r);
-                let want: Vec<i32> = b.iter().map(|x| x.1).chain(std::iter::repeat(pts.len() as i32)).take(f.conv[l].width).collect();
+                let want: Vec<i32> =
+                    b.iter().map(|x| x.1).chain(std::iter::repeat(pts.len() as i32)).take(f.conv[l].width).collect();
                 assert_eq!(f.conv[l].row(i), &want[..], "conv l{l} row {i}");
                 // V2G: the k nearest image points within r (distances equal; ties may differ at the cut).
                 let bi = brute(img, q, r);
@@ -97,7 +105,12 @@ fn tables_match_brute_force_and_reader_round_trips() {
             if l < 2 {
                 for (i, q) in f.pts[l + 1].iter().enumerate() {
                     let b = brute(pts, q, r);
-                    let want: Vec<i32> = b.iter().map(|x| x.1).chain(std::iter::repeat(pts.len() as i32)).take(f.pool[l].width).collect();
+                    let want: Vec<i32> = b
+                        .iter()
+                        .map(|x| x.1)
+                        .chain(std::iter::repeat(pts.len() as i32))
+                        .take(f.pool[l].width)
+                        .collect();
                     assert_eq!(f.pool[l].row(i), &want[..], "pool l{l} row {i}");
                 }
                 for (i, q) in pts.iter().enumerate() {
@@ -148,11 +161,22 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     // kill -9 mid-run, then rerun: the same bytes as the uninterrupted run.
     let killed = tmp.path().join("killed");
     let bin = env!("CARGO_BIN_EXE_mbf-pipe");
-    let args = ["prepare", root.to_str().unwrap(), "--out", killed.to_str().unwrap(), "--size", "48", "--frames-per-file", "6"];
+    let args = [
+        "prepare",
+        root.to_str().unwrap(),
+        "--out",
+        killed.to_str().unwrap(),
+        "--size",
+        "48",
+        "--frames-per-file",
+        "6",
+    ];
     let mut child = std::process::Command::new(bin).args(args).stderr(std::process::Stdio::null()).spawn().unwrap();
     let t0 = std::time::Instant::now();
     loop {
-        let done = std::fs::read_dir(shards_dir(&killed)).map(|d| d.filter_map(|e| e.ok()).filter(|e| e.path().extension().is_some_and(|x| x == "done")).count()).unwrap_or(0);
+        let done = std::fs::read_dir(shards_dir(&killed))
+            .map(|d| d.filter_map(|e| e.ok()).filter(|e| e.path().extension().is_some_and(|x| x == "done")).count())
+            .unwrap_or(0);
         if done >= 1 || t0.elapsed().as_secs() > 300 {
             break;
         }
@@ -167,7 +191,11 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     assert!(String::from_utf8_lossy(&out.stdout).contains("already done"));
     assert_eq!(differing(&shard_bytes(&killed), &reference), Vec::<String>::new());
     // A killed run's temporaries are not left behind by the rerun.
-    assert!(std::fs::read_dir(shards_dir(&killed)).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-")));
+    assert!(std::fs::read_dir(shards_dir(&killed)).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .contains(".tmp-")));
 
     // A changed input file redoes exactly the unit that reads it.
     std::thread::sleep(std::time::Duration::from_millis(20));
@@ -175,5 +203,7 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     std::fs::write(&depth, std::fs::read(&depth).unwrap()).unwrap();
     let s = run::run(&root, &whole, &opts()).unwrap();
     assert_eq!((s.files_written, s.files_skipped), (1, s.files_total - 1));
-    assert_eq!(differing(&shard_bytes(&whole), &reference), Vec::<String>::new(), "same content, same bytes");
+    // The marker records the new mtime; the tables are the same bytes.
+    let redone = differing(&shard_bytes(&whole), &reference);
+    assert_eq!(redone, vec!["valid-00000.parquet.done".to_string()]);
 }

@@ -46,15 +46,8 @@ fn floor_small(x: f32) -> i32 {
 }
 
 /// Filters a row-major image of width `w` into `out`.
-pub(crate) fn bilateral(
-    src: &[f32],
-    w: usize,
-    sigma_color: f64,
-    sigma_space: f64,
-    out: &mut [f32],
-) {
-    let (lo, hi) =
-        src.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f64, out: &mut [f32]) {
+    let (lo, hi) = src.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
     if (hi as f64 - lo as f64).abs() < f32::EPSILON as f64 {
         out.copy_from_slice(src);
         return;
@@ -116,9 +109,7 @@ pub(crate) fn bilateral(
             let anchor = &prow(py)[a0..a1];
             let partner = &prow(py + dy)[a0.wrapping_add_signed(dx)..][..a1 - a0];
             let n = a1 - a0;
-            for (((b, f), &p), &c) in
-                bin[..n].iter_mut().zip(&mut frac[..n]).zip(partner).zip(anchor)
-            {
+            for (((b, f), &p), &c) in bin[..n].iter_mut().zip(&mut frac[..n]).zip(partner).zip(anchor) {
                 let alpha = (p - c).abs() * scale_index;
                 let i = floor_small(alpha);
                 *b = i as u32;
@@ -128,9 +119,7 @@ pub(crate) fn bilateral(
                 // min(): the index never exceeds BINS; this lets the bounds check go.
                 *e = lut[(b as usize).min(BINS)];
             }
-            for (wt, (&[l0, l1], &f)) in
-                ring[k][py % 3][a0..a1].iter_mut().zip(ends.iter().zip(&frac))
-            {
+            for (wt, (&[l0, l1], &f)) in ring[k][py % 3][a0..a1].iter_mut().zip(ends.iter().zip(&frac)) {
                 *wt = space * (l1 * f + l0 * (1.0 - f));
             }
         }
@@ -182,9 +171,7 @@ mod tests {
 
     #[test]
     fn floor_small_is_floor_up_to_ties() {
-        for x in
-            [0.0f32, 1e-9, 0.25, 0.5, 0.999_999_9, 1.0, 1.5, 2.0, 3.0, 4095.999, 4096.0, 4096.5]
-        {
+        for x in [0.0f32, 1e-9, 0.25, 0.5, 0.999_999_9, 1.0, 1.5, 2.0, 3.0, 4095.999, 4096.0, 4096.5] {
             let i = floor_small(x);
             let f = x - i as f32;
             let exact = x.floor();
@@ -197,8 +184,7 @@ mod tests {
     /// order, weights from the interpolated table, sums in f64.
     fn direct(src: &[f32], w: usize) -> Vec<f32> {
         let h = src.len() / w;
-        let (lo, hi) =
-            src.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+        let (lo, hi) = src.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
         let si = BINS as f32 / (hi - lo);
         let lut: Vec<f32> = (0..BINS + 2)
             .map(|i| {
@@ -268,9 +254,7 @@ mod tests {
         let base = |i: usize| if i % w < 10 { 1.0 } else { 5.0 };
         let src: Vec<f32> = (0..w * 20).map(|i| base(i) + ripple(i)).collect();
         let out = filter(&src, w);
-        let energy = |v: &[f32]| -> f32 {
-            v.iter().enumerate().map(|(i, &x)| (x - base(i) - 0.03).powi(2)).sum()
-        };
+        let energy = |v: &[f32]| -> f32 { v.iter().enumerate().map(|(i, &x)| (x - base(i) - 0.03).powi(2)).sum() };
         for (i, &o) in out.iter().enumerate() {
             assert!((base(i)..=base(i) + 0.06).contains(&o), "{i}: {o}");
         }

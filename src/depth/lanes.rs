@@ -51,9 +51,7 @@ mod imp {
         #[inline(always)]
         pub(crate) fn deinterleave(a: Self, b: Self) -> (Self, Self) {
             // SAFETY: SSE only (x86-64 baseline).
-            unsafe {
-                (Lanes(_mm_shuffle_ps::<0x88>(a.0, b.0)), Lanes(_mm_shuffle_ps::<0xdd>(a.0, b.0)))
-            }
+            unsafe { (Lanes(_mm_shuffle_ps::<0x88>(a.0, b.0)), Lanes(_mm_shuffle_ps::<0xdd>(a.0, b.0))) }
         }
     }
 }

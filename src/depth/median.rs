@@ -20,8 +20,7 @@ use super::lanes::Lanes;
 /// Pairs of pixels per evaluation.
 const LANES: usize = 4;
 /// An optimal 9-comparator sorting network for 5 values.
-const SORT5: [(usize, usize); 9] =
-    [(0, 1), (3, 4), (2, 4), (2, 3), (0, 3), (0, 2), (1, 4), (1, 3), (1, 2)];
+const SORT5: [(usize, usize); 9] = [(0, 1), (3, 4), (2, 4), (2, 3), (0, 3), (0, 2), (1, 4), (1, 3), (1, 2)];
 /// Slots (`column * 5 + rank`) holding order statistics 7..=12 of four sorted columns after
 /// `merge4`.
 const RANK_SLOTS: [usize; 6] = [8, 5, 9, 12, 13, 14];
@@ -138,8 +137,7 @@ pub(crate) fn median5(src: &[f32], w: usize, out: &mut [f32]) {
             col[..2].fill(first);
             col[w + 2..].fill(last);
             for m in (0..half).step_by(LANES) {
-                let (e, o) =
-                    Lanes::deinterleave(Lanes::load(col, 2 * m), Lanes::load(col, 2 * m + LANES));
+                let (e, o) = Lanes::deinterleave(Lanes::load(col, 2 * m), Lanes::load(col, 2 * m + LANES));
                 e.store(ev, m);
                 o.store(od, m);
             }
@@ -340,12 +338,7 @@ mod tests {
             merge4(&mut v);
             let shared: usize = ones[1..5].iter().sum();
             for (i, &s) in RANK_SLOTS.iter().enumerate() {
-                assert_eq!(
-                    lane0(v[s]),
-                    (7 + i >= 20 - shared) as u8 as f32,
-                    "{ones:?} rank {}",
-                    7 + i
-                );
+                assert_eq!(lane0(v[s]), (7 + i >= 20 - shared) as u8 as f32, "{ones:?} rank {}", 7 + i);
             }
             let ranks = RANK_SLOTS.map(|s| v[s]);
             let left = lane0(median_with(&ranks, &column(ones[0])));
@@ -392,8 +385,7 @@ mod tests {
     #[test]
     fn matches_brute_force_with_replicated_border() {
         for (w, h) in [(37, 9), (1, 4), (2, 2), (8, 5), (70, 3)] {
-            let src: Vec<f32> =
-                (0..w * h).map(|i| ((i * 2654435761usize) % 1000) as f32 * 0.01 - 2.0).collect();
+            let src: Vec<f32> = (0..w * h).map(|i| ((i * 2654435761usize) % 1000) as f32 * 0.01 - 2.0).collect();
             assert_eq!(median(&src, w), brute_median(&src, w), "{w}x{h}");
         }
     }

@@ -95,8 +95,7 @@ pub fn complete_depth(depth: &DepthMap, cfg: &CompletionConfig) -> DepthMap {
     // 1-2. Invert valid depths so that nearer surfaces win the max filters below.
     let mut s: Vec<f32> = raw.iter().map(|&d| if d > t { cfg.max_depth - d } else { d }).collect();
     // 3. Dilate each depth bin with its own cross; compose far, then med, then near.
-    let bins =
-        [(cfg.med_max, f32::INFINITY, 1), (cfg.near_max, cfg.med_max, 2), (t, cfg.near_max, 3)];
+    let bins = [(cfg.med_max, f32::INFINITY, 1), (cfg.near_max, cfg.med_max, 2), (t, cfg.near_max, 3)];
     for (lo, hi, arm) in bins {
         let mut any = false;
         for (bv, &d) in a.iter_mut().zip(raw) {
@@ -216,9 +215,7 @@ mod tests {
     #[test]
     fn smooth_valid_map_keeps_its_values() {
         let (w, h) = (64, 48);
-        let d = map(w, h, |x, y| {
-            1.2 + 0.002 * x as f32 + 0.0015 * y as f32 + 0.0004 * ((x * 13 + y * 7) % 5) as f32
-        });
+        let d = map(w, h, |x, y| 1.2 + 0.002 * x as f32 + 0.0015 * y as f32 + 0.0004 * ((x * 13 + y * 7) % 5) as f32);
         let out = complete_depth(&d, &CompletionConfig::default());
         let r = 12;
         let mut changes = Vec::new();

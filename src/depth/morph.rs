@@ -76,13 +76,7 @@ pub(crate) fn along_cols<E: Extreme>(src: &[f32], w: usize, r: usize, out: &mut 
 }
 
 /// Full (2r+1)x(2r+1) square kernel, separably (`tmp` holds the row pass).
-pub(crate) fn square<E: Extreme>(
-    src: &[f32],
-    w: usize,
-    r: usize,
-    tmp: &mut [f32],
-    out: &mut [f32],
-) {
+pub(crate) fn square<E: Extreme>(src: &[f32], w: usize, r: usize, tmp: &mut [f32], out: &mut [f32]) {
     along_rows::<E>(src, w, r, tmp);
     along_cols::<E>(tmp, w, r, out);
 }
@@ -107,13 +101,7 @@ pub(crate) fn close_square(s: &mut [f32], w: usize, r: usize, tmp: &mut [f32], t
 /// (outside ignored), all windows read before any replacement: `s[m] = cv2.dilate(s, FULL)[m]`.
 /// Separable, but only the rows near listed pixels get a row pass (into `row_max`) and only
 /// the listed pixels a column pass. Returns whether any value changed.
-pub(crate) fn fill_from_dilation(
-    s: &mut [f32],
-    w: usize,
-    r: usize,
-    row_max: &mut [f32],
-    at: &[usize],
-) -> bool {
+pub(crate) fn fill_from_dilation(s: &mut [f32], w: usize, r: usize, row_max: &mut [f32], at: &[usize]) -> bool {
     let h = s.len() / w;
     let window = |i: usize| (i / w).saturating_sub(r)..=(i / w + r).min(h - 1);
     let mut pad = vec![0.0; w + 2 * r];
@@ -218,8 +206,7 @@ mod tests {
         let dilated = brute(&src, w, &full9, true);
         let mut s = src.clone();
         let mut row_max = vec![0.0; src.len()];
-        let at: Vec<usize> =
-            (0..src.len()).filter(|i| (i % w + i / w) % 3 == 0 && src[*i] < 1.0).collect();
+        let at: Vec<usize> = (0..src.len()).filter(|i| (i % w + i / w) % 3 == 0 && src[*i] < 1.0).collect();
         assert!(fill_from_dilation(&mut s, w, 4, &mut row_max, &at));
         for i in 0..src.len() {
             let expect = if at.contains(&i) { dilated[i] } else { src[i] };

@@ -72,7 +72,12 @@ fn classify(dir: &Path, choice: DatasetChoice) -> Result<Option<SceneSource>> {
     }
     // The decoded export is preferred when a scene has both: it is what the user extracted.
     if dir.join("color").is_dir() && dir.join("pose").is_dir() {
-        return Ok(Some(SceneSource { dataset: Dataset::ScanNet, scene, dir: dir.to_owned(), layout: SceneLayout::ScanNetExport }));
+        return Ok(Some(SceneSource {
+            dataset: Dataset::ScanNet,
+            scene,
+            dir: dir.to_owned(),
+            layout: SceneLayout::ScanNetExport,
+        }));
     }
     let own = dir.join(format!("{scene}.sens"));
     let file = if own.is_file() {
@@ -80,7 +85,12 @@ fn classify(dir: &Path, choice: DatasetChoice) -> Result<Option<SceneSource>> {
     } else {
         sorted_entries(dir)?.into_iter().map(|e| e.path()).find(|p| p.extension().is_some_and(|x| x == "sens"))
     };
-    Ok(file.map(|file| SceneSource { dataset: Dataset::ScanNet, scene, dir: dir.to_owned(), layout: SceneLayout::Sens { file } }))
+    Ok(file.map(|file| SceneSource {
+        dataset: Dataset::ScanNet,
+        scene,
+        dir: dir.to_owned(),
+        layout: SceneLayout::Sens { file },
+    }))
 }
 
 /// Every scene under `root` (the root itself may be one scene), in sorted path order.
@@ -203,10 +213,11 @@ fn three_dmatch(s: &SceneSource, k_path: &Path, seqs: &[PathBuf], rejects: &mut 
                     depth_k: k,
                 }),
                 (c, d, p) => {
-                    let missing: Vec<&str> = [(c.is_none(), "color.png"), (d.is_none(), "depth.png"), (p.is_none(), "pose.txt")]
-                        .into_iter()
-                        .filter_map(|(m, n)| m.then_some(n))
-                        .collect();
+                    let missing: Vec<&str> =
+                        [(c.is_none(), "color.png"), (d.is_none(), "depth.png"), (p.is_none(), "pose.txt")]
+                            .into_iter()
+                            .filter_map(|(m, n)| m.then_some(n))
+                            .collect();
                     let path = seq.join(format!("frame-{id:06}"));
                     rejects.push(Reject::new("ingest", &path, Some(id), format!("missing {}", missing.join(", "))));
                 }

@@ -163,7 +163,10 @@ fn reject_odd_sizes(frames: Vec<FrameRecord>, rejects: &mut Vec<Reject>) -> Vec<
                     "ingest",
                     &path,
                     Some(f.frame_id),
-                    format!("wrong size: colour {:?} / depth {:?}, the scene's frames are {c:?} / {d:?}", f.color_size, f.depth_size),
+                    format!(
+                        "wrong size: colour {:?} / depth {:?}, the scene's frames are {c:?} / {d:?}",
+                        f.color_size, f.depth_size
+                    ),
                 ));
             }
             ok

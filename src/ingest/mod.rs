@@ -51,9 +51,17 @@ pub enum DatasetChoice {
 /// Where one frame's bytes live.
 #[derive(Clone, Debug, PartialEq)]
 pub enum FrameSource {
-    Files { color: PathBuf, depth: PathBuf, pose: PathBuf },
+    Files {
+        color: PathBuf,
+        depth: PathBuf,
+        pose: PathBuf,
+    },
     /// A record inside a raw `.sens` file, starting at `offset`; `index` is its frame number.
-    Sens { file: PathBuf, offset: u64, index: u64 },
+    Sens {
+        file: PathBuf,
+        offset: u64,
+        index: u64,
+    },
 }
 
 /// One valid frame: ids, sources, camera model and camera-to-world pose.

@@ -53,7 +53,8 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {
     let (ds, scene, seq) = (t.str("dataset")?, t.str("scene")?, t.str("sequence")?);
     let id = t.i64("frame_id")?;
     let (cp, dp, pp, so) = (t.str("color_path")?, t.str("depth_path")?, t.str("pose_path")?, t.i64("sens_offset")?);
-    let (cw, ch, dw, dh) = (t.i32("color_width")?, t.i32("color_height")?, t.i32("depth_width")?, t.i32("depth_height")?);
+    let (cw, ch, dw, dh) =
+        (t.i32("color_width")?, t.i32("color_height")?, t.i32("depth_width")?, t.i32("depth_height")?);
     let kc = [t.f64("color_fx")?, t.f64("color_fy")?, t.f64("color_cx")?, t.f64("color_cy")?];
     let kd = [t.f64("depth_fx")?, t.f64("depth_fy")?, t.f64("depth_cx")?, t.f64("depth_cy")?];
     let scale = t.f64("depth_scale")?;
@@ -69,9 +70,18 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {
             let source = if so.is_null(i) {
                 FrameSource::Files { color: cp.value(i).into(), depth: dp.value(i).into(), pose: pp.value(i).into() }
             } else {
-                FrameSource::Sens { file: PathBuf::from(cp.value(i)), offset: so.value(i) as u64, index: id.value(i) as u64 }
+                FrameSource::Sens {
+                    file: PathBuf::from(cp.value(i)),
+                    offset: so.value(i) as u64,
+                    index: id.value(i) as u64,
+                }
             };
-            let k = |v: &[&arrow::array::Float64Array; 4]| Intrinsics { fx: v[0].value(i), fy: v[1].value(i), cx: v[2].value(i), cy: v[3].value(i) };
+            let k = |v: &[&arrow::array::Float64Array; 4]| Intrinsics {
+                fx: v[0].value(i),
+                fy: v[1].value(i),
+                cx: v[2].value(i),
+                cy: v[3].value(i),
+            };
             Ok(FrameRecord {
                 dataset,
                 scene: scene.value(i).to_owned(),

@@ -38,8 +38,8 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Serialises `value` as pretty JSON, atomically.
 pub fn write_json_atomic<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_vec_pretty(value)
-        .map_err(|e| Error::format(path, format!("cannot serialise JSON: {e}")))?;
+    let text =
+        serde_json::to_vec_pretty(value).map_err(|e| Error::format(path, format!("cannot serialise JSON: {e}")))?;
     write_bytes_atomic(path, &text)
 }
 

@@ -2,12 +2,12 @@
 //! atomically with zstd, read it back and pull typed columns by name.
 
 use crate::error::{Error, Result};
+use arrow::array::RecordBatchReader;
 use arrow::array::{
     Array, ArrayRef, AsArray, Float32Array, Float64Array, Int32Array, Int64Array, ListBuilder, PrimitiveBuilder,
     StringArray,
 };
 use arrow::datatypes::{ArrowPrimitiveType, Float32Type, Float64Type, Int32Type, UInt8Type};
-use arrow::array::RecordBatchReader;
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -54,7 +54,11 @@ impl TableBuilder {
         self.push(name, false, Arc::new(Float32Array::from_iter_values(v)))
     }
     /// A list<T> column: one variable-length list of primitives per row.
-    pub fn list<T: ArrowPrimitiveType, L: AsRef<[T::Native]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+    pub fn list<T: ArrowPrimitiveType, L: AsRef<[T::Native]>>(
+        self,
+        name: &str,
+        v: impl IntoIterator<Item = L>,
+    ) -> Self {
         let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
         for row in v {
             b.values().append_slice(row.as_ref());
@@ -167,13 +171,9 @@ impl Table {
     }
 
     fn col<T: 'static>(&self, name: &str, want: &str) -> Result<&T> {
-        let c = self
-            .batch
-            .column_by_name(name)
-            .ok_or_else(|| pq_err(&self.path, format!("missing column `{name}`")))?;
-        c.as_any()
-            .downcast_ref::<T>()
-            .ok_or_else(|| pq_err(&self.path, format!("column `{name}` is not {want}")))
+        let c =
+            self.batch.column_by_name(name).ok_or_else(|| pq_err(&self.path, format!("missing column `{name}`")))?;
+        c.as_any().downcast_ref::<T>().ok_or_else(|| pq_err(&self.path, format!("column `{name}` is not {want}")))
     }
 
     pub fn str(&self, name: &str) -> Result<&StringArray> {
@@ -190,10 +190,8 @@ impl Table {
     }
     /// A list<T> column as one Vec per row.
     pub fn list<T: ArrowPrimitiveType>(&self, name: &str) -> Result<Vec<Vec<T::Native>>> {
-        let c = self
-            .batch
-            .column_by_name(name)
-            .ok_or_else(|| pq_err(&self.path, format!("missing column `{name}`")))?;
+        let c =
+            self.batch.column_by_name(name).ok_or_else(|| pq_err(&self.path, format!("missing column `{name}`")))?;
         let want = DataType::List(Arc::new(Field::new_list_field(T::DATA_TYPE, true)));
         let l = c
             .as_list_opt::<i32>()

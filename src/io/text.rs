@@ -10,10 +10,7 @@ use std::path::Path;
 pub fn parse_matrix(path: &Path, text: &str, rows: usize, cols: usize) -> Result<Vec<f64>> {
     let vals = text
         .split_whitespace()
-        .map(|tok| {
-            tok.parse::<f64>()
-                .map_err(|_| Error::format(path, format!("not a number: `{tok}`")))
-        })
+        .map(|tok| tok.parse::<f64>().map_err(|_| Error::format(path, format!("not a number: `{tok}`"))))
         .collect::<Result<Vec<f64>>>()?;
     if vals.len() != rows * cols {
         return Err(Error::format(

@@ -100,7 +100,11 @@ pub struct PairsSummary {
 
 /// Which split each scene belongs to: the user's file, then `<root>/splits.txt`, then
 /// ScanNet's `<split>/scans/` folders, then the dataset's published lists.
-fn resolve_split(root: &Path, frames: &[FrameRecord], opts: &PairsOptions) -> Result<(String, Box<dyn Fn(&FrameRecord) -> Option<Split>>)> {
+fn resolve_split(
+    root: &Path,
+    frames: &[FrameRecord],
+    opts: &PairsOptions,
+) -> Result<(String, Box<dyn Fn(&FrameRecord) -> Option<Split>>)> {
     let tagged = match &opts.split_file {
         Some(f) => Some(splits::read_tagged(f)?),
         None if root.join("splits.txt").is_file() => Some(splits::read_tagged(&root.join("splits.txt"))?),
@@ -112,7 +116,8 @@ fn resolve_split(root: &Path, frames: &[FrameRecord], opts: &PairsOptions) -> Re
     let from_folder = frames.iter().any(|f| splits::folder_split(&frame_dir(f)).is_some());
     let tdm = splits::three_dmatch_default();
     let sn = splits::scannet_default(opts.scannet_splits);
-    let source = format!("{}; {}{}", tdm.source, sn.source, if from_folder { "; ScanNet <split>/scans folders" } else { "" });
+    let source =
+        format!("{}; {}{}", tdm.source, sn.source, if from_folder { "; ScanNet <split>/scans folders" } else { "" });
     Ok((
         source,
         Box::new(move |f| match f.dataset {
@@ -153,7 +158,12 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
         }
     }
     for (scene, path) in unassigned {
-        rejects.push(Reject::new("pairs", &path, None, format!("scene `{scene}` is in no split list ({split_source}); skipped")));
+        rejects.push(Reject::new(
+            "pairs",
+            &path,
+            None,
+            format!("scene `{scene}` is in no split list ({split_source}); skipped"),
+        ));
     }
     let mut counts = BTreeMap::new();
     for split in Split::ALL {
@@ -178,7 +188,10 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
 pub fn read_manifest(work: &Path, name: &str) -> Result<Vec<PairRecord>> {
     let p = manifest_path(work, name);
     if !p.is_file() {
-        return Err(Error::io(&p, std::io::Error::new(std::io::ErrorKind::NotFound, "no such manifest; run `mbf-pipe pairs` first")));
+        return Err(Error::io(
+            &p,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such manifest; run `mbf-pipe pairs` first"),
+        ));
     }
     table::read_manifest(&p)
 }

@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::Path;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     Train,
@@ -69,7 +71,10 @@ pub fn parse_tagged(path: &Path, text: &str) -> Result<SplitMap> {
                 scenes.insert(scene.to_owned(), split);
             }
             _ => {
-                return Err(Error::format(path, format!("line {}: expected `TRAIN|VALID|TEST, scene`, found `{line}`", n + 1)))
+                return Err(Error::format(
+                    path,
+                    format!("line {}: expected `TRAIN|VALID|TEST, scene`, found `{line}`", n + 1),
+                ))
             }
         }
     }
@@ -137,7 +142,10 @@ mod tests {
     fn tagged_parsing_and_errors() {
         let p = Path::new("s.txt");
         let m = parse_tagged(p, "# comment\nTRAIN, a\n\n  valid ,b \nTEST,c\n").unwrap();
-        assert_eq!((m.get("a"), m.get("b"), m.get("c"), m.get("d")), (Some(Split::Train), Some(Split::Valid), Some(Split::Test), None));
+        assert_eq!(
+            (m.get("a"), m.get("b"), m.get("c"), m.get("d")),
+            (Some(Split::Train), Some(Split::Valid), Some(Split::Test), None)
+        );
         let e = parse_tagged(p, "TRAIN, a\nBOGUS, b\n").unwrap_err().to_string();
         assert!(e.contains("s.txt") && e.contains("line 2"), "{e}");
     }

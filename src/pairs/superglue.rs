@@ -15,7 +15,8 @@ fn scene_and_frame(path: &Path, tok: &str) -> Result<(String, i64)> {
     let bad = || Error::format(path, format!("cannot read scene and frame from `{tok}`"));
     let scene = parts.iter().find(|p| p.starts_with("scene")).ok_or_else(bad)?;
     let file = parts.last().ok_or_else(bad)?;
-    let id = file.strip_prefix("frame-").and_then(|r| r.split('.').next()).and_then(|n| n.parse().ok()).ok_or_else(bad)?;
+    let id =
+        file.strip_prefix("frame-").and_then(|r| r.split('.').next()).and_then(|n| n.parse().ok()).ok_or_else(bad)?;
     Ok((scene.to_string(), id))
 }
 
@@ -42,7 +43,9 @@ pub fn parse(path: &Path, text: &str) -> Result<Vec<ListedPair>> {
             let (scene1, frame1) = scene_and_frame(path, tok[1]).map_err(at)?;
             let t: Vec<f64> = tok[22..38]
                 .iter()
-                .map(|s| s.parse::<f64>().map_err(|_| Error::format(path, format!("line {}: not a number `{s}`", n + 1))))
+                .map(|s| {
+                    s.parse::<f64>().map_err(|_| Error::format(path, format!("line {}: not a number `{s}`", n + 1)))
+                })
                 .collect::<Result<_>>()?;
             let gt = pose_from_row_major(path, &t).map_err(at)?;
             Ok(ListedPair { scene0, frame0, scene1, frame1, gt })
@@ -53,7 +56,8 @@ pub fn parse(path: &Path, text: &str) -> Result<Vec<ListedPair>> {
 /// Keeps the listed pairs whose two frames were ingested; the others become rejects.
 pub fn import(list: &Path, frames: &[FrameRecord]) -> Result<(Vec<PairRecord>, Vec<Reject>)> {
     let listed = parse(list, &crate::io::text::read_text(list)?)?;
-    let index: HashMap<(&str, i64), usize> = frames.iter().enumerate().map(|(i, f)| ((f.scene.as_str(), f.frame_id), i)).collect();
+    let index: HashMap<(&str, i64), usize> =
+        frames.iter().enumerate().map(|(i, f)| ((f.scene.as_str(), f.frame_id), i)).collect();
     let mut pairs = Vec::new();
     let mut rejects = Vec::new();
     for (n, p) in listed.into_iter().enumerate() {

@@ -43,7 +43,8 @@ pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
             let row = |a: &arrow::array::Int64Array| (!a.is_null(i)).then(|| a.value(i) as usize);
             Ok(PairRecord {
                 pair_id: id.value(i) as u64,
-                dataset: Dataset::parse(ds.value(i)).ok_or_else(|| Error::format(path, format!("row {i}: unknown dataset")))?,
+                dataset: Dataset::parse(ds.value(i))
+                    .ok_or_else(|| Error::format(path, format!("row {i}: unknown dataset")))?,
                 scene: scene.value(i).to_owned(),
                 sequence: seq.value(i).to_owned(),
                 frame0: f0.value(i),

@@ -112,8 +112,12 @@ fn geometry(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> Geometr
     let size = cfg.size;
     let depth = resize::crop_resize_depth(&completed_depth(frame, cfg), size);
     let k = match cfg.intrinsics {
-        IntrinsicsSource::Depth => resize::adjust_intrinsics(&rec.depth_k, rec.depth_size.0, rec.depth_size.1, size as u32),
-        IntrinsicsSource::Color => resize::adjust_intrinsics(&rec.color_k, rec.color_size.0, rec.color_size.1, size as u32),
+        IntrinsicsSource::Depth => {
+            resize::adjust_intrinsics(&rec.depth_k, rec.depth_size.0, rec.depth_size.1, size as u32)
+        }
+        IntrinsicsSource::Color => {
+            resize::adjust_intrinsics(&rec.color_k, rec.color_size.0, rec.color_size.1, size as u32)
+        }
     };
     let img_pts = pyramid::point_pyramid(&depth, &k, LEVELS);
     let mut level0 = pyramid::filter_holes(&img_pts[0]);

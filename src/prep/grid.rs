@@ -184,14 +184,12 @@ mod tests {
     #[test]
     fn barycentres_match_a_direct_computation() {
         let mut rng = crate::rng::Rng::new(3);
-        let pts: Vec<[f32; 3]> =
-            (0..3000).map(|_| std::array::from_fn(|_| rng.range(-1.0, 1.5) as f32)).collect();
+        let pts: Vec<[f32; 3]> = (0..3000).map(|_| std::array::from_fn(|_| rng.range(-1.0, 1.5) as f32)).collect();
         let dl = 0.25f32;
         let out = grid_subsample(&pts, dl);
         // Direct: group by floor((p - origin)/dl) and average in f64.
-        let origin: [f32; 3] = std::array::from_fn(|c| {
-            (pts.iter().map(|p| p[c]).fold(f32::INFINITY, f32::min) / dl).floor() * dl
-        });
+        let origin: [f32; 3] =
+            std::array::from_fn(|c| (pts.iter().map(|p| p[c]).fold(f32::INFINITY, f32::min) / dl).floor() * dl);
         let mut cells = std::collections::BTreeMap::<[i64; 3], ([f64; 3], f64)>::new();
         for p in &pts {
             let i: [i64; 3] = std::array::from_fn(|c| ((p[c] - origin[c]) / dl).floor() as i64);
@@ -202,8 +200,7 @@ mod tests {
             e.1 += 1.0;
         }
         assert_eq!(out.len(), cells.len());
-        let mut want: Vec<[f32; 3]> =
-            cells.values().map(|(s, n)| std::array::from_fn(|c| (s[c] / n) as f32)).collect();
+        let mut want: Vec<[f32; 3]> = cells.values().map(|(s, n)| std::array::from_fn(|c| (s[c] / n) as f32)).collect();
         let mut got = out.clone();
         want.sort_by(|a, b| a.partial_cmp(b).unwrap());
         got.sort_by(|a, b| a.partial_cmp(b).unwrap());

@@ -107,41 +107,83 @@ impl CellGrid {
     /// (distance, index).
     fn within(&self, q: &[f32; 3], r: f32, out: &mut Vec<u64>) {
         let r2 = r * r;
+        self.scan(
+            q,
+            r,
+            |_| r2 * (1.0 + MARGIN),
+            |key, dist| {
+                if dist < r2 {
+                    out.push(key);
+                }
+            },
+        );
+    }
+
+    /// The packed key of the nearest support strictly within r. Rows are visited own row
+    /// first and skipped once farther than the best so far (ties kept, so the lowest index
+    /// among equal distances still wins).
+    fn nearest(&self, q: &[f32; 3], r: f32) -> Option<u64> {
+        let r2 = r * r;
+        let best = std::cell::Cell::new(u64::MAX);
+        let bound = |_: ()| {
+            let b = best.get();
+            if b == u64::MAX {
+                r2 * (1.0 + MARGIN)
+            } else {
+                f32::from_bits((b >> 32) as u32) * (1.0 + MARGIN) + f32::MIN_POSITIVE
+            }
+        };
+        self.scan(q, r, bound, |key, dist| {
+            if dist < r2 && key < best.get() {
+                best.set(key);
+            }
+        });
+        (best.get() != u64::MAX).then(|| best.get())
+    }
+
+    /// Calls `visit(key, dist)` for the supports of every (y, z) cell row whose squared
+    /// gap to q is below `bound(())` (re-evaluated per row), the query's own row first;
+    /// x is limited to the cells overlapping [q - r, q + r].
+    fn scan(&self, q: &[f32; 3], r: f32, bound: impl Fn(()) -> f32, mut visit: impl FnMut(u64, f32)) {
         let d = self.dims.map(|x| x as isize);
         // Cell ranges overlapping [q - r, q + r] per axis (clamped to the grid), with a
         // margin far above f32 rounding so that no support within r is skipped.
-        const MARGIN: f32 = 1e-3;
         let span = |c: usize| {
             let lo = ((q[c] - r - self.origin[c]) / self.cell - MARGIN).floor() as isize;
             let hi = ((q[c] + r - self.origin[c]) / self.cell + MARGIN).floor() as isize;
             (lo.max(0), hi.min(d[c] - 1))
         };
         let ((x0, x1), (y0, y1), (z0, z1)) = (span(0), span(1), span(2));
+        if x0 > x1 {
+            return;
+        }
         // Squared distance from q to a cell's slab along one axis.
         let gap = |c: usize, i: isize| {
             let lo = self.origin[c] + i as f32 * self.cell;
             let g = (lo - q[c]).max(q[c] - (lo + self.cell)).max(0.0);
             g * g
         };
-        for z in z0..=z1 {
-            let gz = gap(2, z);
-            for y in y0..=y1 {
-                if gz + gap(1, y) >= r2 * (1.0 + MARGIN) {
-                    continue;
-                }
-                let row = (d[0] * (y + d[1] * z)) as usize;
-                let (a, b) = (self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
-                for (s, idx) in &self.sorted[a..b] {
-                    let (dx, dy, dz) = (s[0] - q[0], s[1] - q[1], s[2] - q[2]);
-                    let dist = dx * dx + dy * dy + dz * dz;
-                    if dist < r2 {
-                        out.push(((dist.to_bits() as u64) << 32) | *idx as u64);
-                    }
-                }
+        let own = |c: usize| (((q[c] - self.origin[c]) / self.cell).floor() as isize).clamp(0, d[c] - 1);
+        let (yq, zq) = (own(1), own(2));
+        let own_row = [(yq, zq)].into_iter().filter(|&(y, z)| (y0..=y1).contains(&y) && (z0..=z1).contains(&z));
+        let others = (z0..=z1).flat_map(|z| (y0..=y1).map(move |y| (y, z))).filter(|&(y, z)| (y, z) != (yq, zq));
+        for (y, z) in own_row.chain(others) {
+            if gap(2, z) + gap(1, y) >= bound(()) {
+                continue;
+            }
+            let row = (d[0] * (y + d[1] * z)) as usize;
+            let (a, b) = (self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
+            for (s, idx) in &self.sorted[a..b] {
+                let (dx, dy, dz) = (s[0] - q[0], s[1] - q[1], s[2] - q[2]);
+                let dist = dx * dx + dy * dy + dz * dz;
+                visit(((dist.to_bits() as u64) << 32) | *idx as u64, dist);
             }
         }
     }
 }
+
+/// Margin far above f32 rounding in the cell bounds: no support within r is skipped.
+const MARGIN: f32 = 1e-3;
 
 /// For each query: the untruncated count within r and the first `keep` supports by
 /// (distance, index), padded with the shadow.
@@ -157,12 +199,6 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
                 buf.clear();
                 grid.within(q, r, buf);
                 let n = buf.len();
-                if keep == 1 {
-                    // Nearest only: a min over the packed keys is the (distance, index) order.
-                    idx.push(buf.iter().min().map_or(shadow, |&k| (k & 0xffff_ffff) as i32));
-                    counts.push(n as u32);
-                    continue;
-                }
                 if n > keep {
                     buf.select_nth_unstable(keep);
                     buf.truncate(keep);
@@ -221,6 +257,12 @@ pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize)
     if supports.is_empty() {
         return IndexTable { width: k, shadow, idx: vec![shadow; queries.len() * k] };
     }
+    if k == 1 {
+        // Nearest only (p2i, up): a pruned scan.
+        let grid = CellGrid::new(supports, r);
+        let idx = queries.par_iter().map(|q| grid.nearest(q, r).map_or(shadow, |k| (k & 0xffff_ffff) as i32)).collect();
+        return IndexTable { width: 1, shadow, idx };
+    }
     let (idx, _) = search(supports, queries, r, k);
     IndexTable { width: k, shadow, idx }
 }
@@ -255,12 +297,15 @@ mod tests {
         let (t, counts) = radius_table(&pts, &queries, 0.035, 30);
         assert!(t.width == 30 && counts.iter().any(|&c| c > 30));
         let knn = knn_within(&pts, &queries, 0.035, 5);
+        let nearest = knn_within(&pts, &queries, 0.035, 1);
         for (i, q) in queries.iter().enumerate() {
             let b = brute(&pts, q, 0.035);
             assert_eq!(counts[i] as usize, b.len());
-            let pad = |n: usize| b.iter().copied().chain(std::iter::repeat(pts.len() as i32)).take(n).collect::<Vec<_>>();
+            let pad =
+                |n: usize| b.iter().copied().chain(std::iter::repeat(pts.len() as i32)).take(n).collect::<Vec<_>>();
             assert_eq!(t.row(i), &pad(30)[..], "query {i}");
             assert_eq!(knn.row(i), &pad(5)[..], "knn query {i}");
+            assert_eq!(nearest.row(i), &pad(1)[..], "nearest query {i}");
         }
         let far = knn_within(&pts, &[[9.0, 9.0, 9.0]], 0.1, 1);
         assert_eq!(far.idx, vec![pts.len() as i32]);

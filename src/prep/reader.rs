@@ -41,10 +41,9 @@ impl ShardStore {
 
     /// Reads one frame: only the row group holding it is decoded.
     pub fn get(&self, scene: &str, frame_id: i64) -> Result<PreparedFrame> {
-        let (file, row) = self
-            .index
-            .get(&(scene.to_owned(), frame_id))
-            .ok_or_else(|| Error::format(self.dir.join(INDEX_FILE), format!("frame {scene}/{frame_id} was not prepared")))?;
+        let (file, row) = self.index.get(&(scene.to_owned(), frame_id)).ok_or_else(|| {
+            Error::format(self.dir.join(INDEX_FILE), format!("frame {scene}/{frame_id} was not prepared"))
+        })?;
         let path = self.dir.join(file);
         let pq = |e: parquet::errors::ParquetError| Error::Parquet { path: path.clone(), reason: e.to_string() };
         let f = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
@@ -60,19 +59,28 @@ impl ShardStore {
         }
         let g = group.ok_or_else(|| Error::format(&path, format!("row {row} is past the end")))?;
         let reader = b.with_row_groups(vec![g]).build().map_err(pq)?;
-        let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| Error::Parquet { path: path.clone(), reason: e.to_string() })?;
+        let batches = reader
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| Error::Parquet { path: path.clone(), reason: e.to_string() })?;
         let batch = arrow::compute::concat_batches(&batches[0].schema(), &batches)
             .map_err(|e| Error::Parquet { path: path.clone(), reason: e.to_string() })?;
         let one = Table { path: path.clone(), batch: batch.slice(row - start, 1) };
         let frame = shard::from_table(&one)?.pop().expect("one row");
         if frame.scene != scene || frame.frame_id != frame_id {
-            return Err(Error::format(&path, format!("row {row} holds {}/{}, index says {scene}/{frame_id}", frame.scene, frame.frame_id)));
+            return Err(Error::format(
+                &path,
+                format!("row {row} holds {}/{}, index says {scene}/{frame_id}", frame.scene, frame.frame_id),
+            ));
         }
         Ok(frame)
     }
 
     /// Yields the frames of `keys` in order while up to `ahead` more load in the background.
-    pub fn prefetch(self: &Arc<Self>, keys: Vec<FrameKey>, ahead: usize) -> impl Iterator<Item = Result<PreparedFrame>> {
+    pub fn prefetch(
+        self: &Arc<Self>,
+        keys: Vec<FrameKey>,
+        ahead: usize,
+    ) -> impl Iterator<Item = Result<PreparedFrame>> {
         let (tx, rx) = std::sync::mpsc::sync_channel(ahead.max(1));
         let store = Arc::clone(self);
         std::thread::spawn(move || {

@@ -28,8 +28,7 @@ fn coeffs(in_size: u32, out_size: u32) -> Vec<(usize, Vec<i32>)> {
             // C's (int) truncates towards zero like `as`; a negative start clamps to 0 anyway.
             let xmin = ((center - support + 0.5) as i64).max(0) as usize;
             let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
-            let w: Vec<f64> =
-                (xmin..xmax).map(|x| triangle((x as f64 - center + 0.5) * ss)).collect();
+            let w: Vec<f64> = (xmin..xmax).map(|x| triangle((x as f64 - center + 0.5) * ss)).collect();
             let total: f64 = w.iter().sum();
             let fixed = w
                 .iter()
@@ -179,8 +178,7 @@ mod tests {
         let c = coeffs(4, 2);
         assert_eq!(c[0].0, 0);
         let one = (1 << PRECISION_BITS) as f64;
-        let expect: Vec<i32> =
-            [0.75, 0.75, 0.25].iter().map(|w| (w / 1.75 * one + 0.5) as i32).collect();
+        let expect: Vec<i32> = [0.75, 0.75, 0.25].iter().map(|w| (w / 1.75 * one + 0.5) as i32).collect();
         assert_eq!(c[0].1, expect);
         assert_eq!(c[1].0, 1);
     }
@@ -188,8 +186,7 @@ mod tests {
     #[test]
     fn nearest_index_rule() {
         // 640x480 -> columns 80..560, then index floor(i * 3.75).
-        let d =
-            DepthMap { width: 640, height: 480, data: (0..640 * 480).map(|i| i as f32).collect() };
+        let d = DepthMap { width: 640, height: 480, data: (0..640 * 480).map(|i| i as f32).collect() };
         let out = crop_resize_depth(&d, 128);
         assert_eq!((out.width, out.height), (128, 128));
         for (y, x) in [(0, 0), (1, 1), (3, 7), (127, 127)] {
@@ -214,13 +211,8 @@ mod tests {
 
     #[test]
     fn normalisation_maps_to_minus_one_one() {
-        let img = RgbImage::from_fn(2, 1, |x, _| {
-            if x == 0 {
-                image::Rgb([0, 255, 51])
-            } else {
-                image::Rgb([255, 0, 102])
-            }
-        });
+        let img =
+            RgbImage::from_fn(2, 1, |x, _| if x == 0 { image::Rgb([0, 255, 51]) } else { image::Rgb([255, 0, 102]) });
         let v = normalize_rgb(&img);
         assert_eq!(v[..2], [-1.0, 1.0]); // channel 0 of both pixels
         assert_eq!(v[2..4], [1.0, -1.0]);

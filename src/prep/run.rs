@@ -78,10 +78,13 @@ pub struct Marker {
     pub rejects: Vec<(String, i64, String)>,
 }
 
+/// FNV-1a over 8-byte words (shard files are hundreds of MB; bytewise is too slow).
 fn fnv64(bytes: &[u8]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= *b as u64;
+    let words = bytes.chunks_exact(8);
+    let tail = words.remainder();
+    for w in words.map(|w| u64::from_le_bytes(w.try_into().expect("8 bytes"))).chain(tail.iter().map(|&b| b as u64)) {
+        h ^= w;
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     format!("{h:016x}")
@@ -97,8 +100,11 @@ fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&
     let m: Marker = crate::io::read_json(&marker_path(dir, file)).ok()?;
     let bytes = std::fs::read(dir.join(file)).ok()?;
     let same = |want: Option<&str>, got: &str| want.is_none_or(|w| w == got);
-    (same(settings, &m.settings) && same(inputs, &m.inputs) && m.bytes == bytes.len() as u64 && m.fnv64 == fnv64(&bytes))
-        .then_some(m)
+    (same(settings, &m.settings)
+        && same(inputs, &m.inputs)
+        && m.bytes == bytes.len() as u64
+        && m.fnv64 == fnv64(&bytes))
+    .then_some(m)
 }
 
 /// Paths, sizes and mtimes of the files a unit reads.
@@ -111,7 +117,10 @@ fn unit_inputs(u: &Unit, frames: &[FrameRecord]) -> String {
         };
         for p in paths {
             let meta = std::fs::metadata(p).ok();
-            let mtime = meta.as_ref().and_then(|m| m.modified().ok()).and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            let mtime = meta
+                .as_ref()
+                .and_then(|m| m.modified().ok())
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
             text.push_str(&format!("{}|{:?}|{:?}\n", p.display(), meta.map(|m| m.len()), mtime));
         }
     }
@@ -297,7 +306,10 @@ fn write_unit(
         // Compression of the previous row group overlaps the next group's compute.
         let (results, wrote) = rayon::join(
             || -> Vec<_> {
-                chunk.par_iter().map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg))).collect()
+                chunk
+                    .par_iter()
+                    .map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg)))
+                    .collect()
             },
             || pending.take().map(|b| write(&mut writer, b)).transpose(),
         );
@@ -368,7 +380,10 @@ pub fn merge_index(work: &Path) -> Result<usize> {
     let have: BTreeSet<&str> = markers.iter().map(|m| m.file.as_str()).collect();
     let missing: Vec<&String> = plan.iter().filter(|f| !have.contains(f.as_str())).collect();
     if !missing.is_empty() {
-        return Err(Error::format(&dir, format!("{} of {} shard files not finished yet (first: {})", missing.len(), plan.len(), missing[0])));
+        return Err(Error::format(
+            &dir,
+            format!("{} of {} shard files not finished yet (first: {})", missing.len(), plan.len(), missing[0]),
+        ));
     }
     let rows: Vec<(&Marker, usize, &(String, i64))> =
         markers.iter().flat_map(|m| m.frames.iter().enumerate().map(move |(i, f)| (m, i, f))).collect();
@@ -392,7 +407,8 @@ pub fn merge_index(work: &Path) -> Result<usize> {
 pub fn verify(work: &Path) -> Result<String> {
     let dir = shards_dir(work);
     let index = read_table(&dir.join(INDEX_FILE))?;
-    let (files, rows, scenes, ids) = (index.str("file")?, index.i64("row")?, index.str("scene")?, index.i64("frame_id")?);
+    let (files, rows, scenes, ids) =
+        (index.str("file")?, index.i64("row")?, index.str("scene")?, index.i64("frame_id")?);
     let mut by_file: BTreeMap<&str, Vec<(usize, &str, i64)>> = BTreeMap::new();
     for i in 0..index.num_rows() {
         by_file.entry(files.value(i)).or_default().push((rows.value(i) as usize, scenes.value(i), ids.value(i)));

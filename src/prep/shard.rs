@@ -78,13 +78,17 @@ pub fn from_table(t: &Table) -> Result<Vec<PreparedFrame>> {
     for (name, n, _) in TABLES {
         let mut per = Vec::new();
         for l in 0..n {
-            per.push((t.list::<Int32Type>(&format!("{name}_l{l}"))?.into_iter(), t.i32(&format!("{name}_l{l}_width"))?));
+            per.push((
+                t.list::<Int32Type>(&format!("{name}_l{l}"))?.into_iter(),
+                t.i32(&format!("{name}_l{l}_width"))?,
+            ));
         }
         tables.push(per);
     }
     let mut out = Vec::with_capacity(t.num_rows());
     for i in 0..t.num_rows() {
-        let img_pts = img.iter_mut().map(|it| unflat(p, it.next().expect("row"), "img_pts")).collect::<Result<Vec<_>>>()?;
+        let img_pts =
+            img.iter_mut().map(|it| unflat(p, it.next().expect("row"), "img_pts")).collect::<Result<Vec<_>>>()?;
         let pts_l = pts.iter_mut().map(|it| unflat(p, it.next().expect("row"), "pts")).collect::<Result<Vec<_>>>()?;
         // Shadow index = support count: geometric level for conv/pool/p2i, the next level
         // for up, the image scale for i2p.
@@ -98,12 +102,17 @@ pub fn from_table(t: &Table) -> Result<Vec<PreparedFrame>> {
             built.push(
                 per.iter_mut()
                     .enumerate()
-                    .map(|(l, (it, w))| IndexTable { width: w.value(i) as usize, shadow: shadow(name, l), idx: it.next().expect("row") })
+                    .map(|(l, (it, w))| IndexTable {
+                        width: w.value(i) as usize,
+                        shadow: shadow(name, l),
+                        idx: it.next().expect("row"),
+                    })
                     .collect(),
             );
         }
         let mut built = built.into_iter();
-        let dataset = Dataset::parse(ds.value(i)).ok_or_else(|| Error::format(p, format!("row {i}: unknown dataset")))?;
+        let dataset =
+            Dataset::parse(ds.value(i)).ok_or_else(|| Error::format(p, format!("row {i}: unknown dataset")))?;
         out.push(PreparedFrame {
             dataset,
             scene: scene.value(i).to_owned(),

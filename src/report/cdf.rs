@@ -74,7 +74,12 @@ pub fn plot(groups: &[(String, Vec<PairMetrics>)], path: &Path) -> Result<()> {
                     }
                 }
                 if text {
-                    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| err(&e))?;
+                    chart
+                        .configure_series_labels()
+                        .background_style(WHITE.mix(0.8))
+                        .border_style(BLACK)
+                        .draw()
+                        .map_err(|e| err(&e))?;
                 }
             }
             root.present().map_err(|e| err(&e))?;
@@ -110,7 +115,15 @@ mod tests {
         let third = 1.0 / 3.0;
         assert_eq!(
             cdf(vec![3.0, 1.0, f64::NAN, 2.0]),
-            vec![(0.0, 0.0), (1.0, 0.0), (1.0, third), (2.0, third), (2.0, 2.0 * third), (3.0, 2.0 * third), (3.0, 1.0)]
+            vec![
+                (0.0, 0.0),
+                (1.0, 0.0),
+                (1.0, third),
+                (2.0, third),
+                (2.0, 2.0 * third),
+                (3.0, 2.0 * third),
+                (3.0, 1.0)
+            ]
         );
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("cdf.png");

@@ -36,11 +36,29 @@ pub const HEADER: [&str; 15] = [
 impl Row {
     pub fn measured(method: &str, train_set: &str, r: &Table1Row) -> Self {
         let v = [
-            r.rot_acc[0], r.rot_acc[1], r.rot_acc[2], r.rot_mean, r.rot_median, r.trans_acc[0], r.trans_acc[1],
-            r.trans_acc[2], r.trans_mean, r.trans_median, r.chamfer_acc[0], r.chamfer_acc[1], r.chamfer_acc[2],
-            r.chamfer_mean, r.chamfer_median,
+            r.rot_acc[0],
+            r.rot_acc[1],
+            r.rot_acc[2],
+            r.rot_mean,
+            r.rot_median,
+            r.trans_acc[0],
+            r.trans_acc[1],
+            r.trans_acc[2],
+            r.trans_mean,
+            r.trans_median,
+            r.chamfer_acc[0],
+            r.chamfer_acc[1],
+            r.chamfer_acc[2],
+            r.chamfer_mean,
+            r.chamfer_median,
         ];
-        Row { method: method.into(), train_set: train_set.into(), source: "measured".into(), pairs: Some(r.pairs), values: v }
+        Row {
+            method: method.into(),
+            train_set: train_set.into(),
+            source: "measured".into(),
+            pairs: Some(r.pairs),
+            values: v,
+        }
     }
 }
 
@@ -53,18 +71,37 @@ pub fn paper_table1() -> Vec<Row> {
 fn parse_paper(path: &Path, text: &str) -> Result<Vec<Row>> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| Error::format(path, format!("no column `{name}`")));
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).ok_or_else(|| Error::format(path, format!("no column `{name}`")))
+    };
     let (m, t) = (col("method")?, col("train_set")?);
     let names = [
-        "rot_acc5", "rot_acc10", "rot_acc45", "rot_mean", "rot_median", "trans_acc5", "trans_acc10", "trans_acc25",
-        "trans_mean", "trans_median", "chamfer_acc1", "chamfer_acc5", "chamfer_acc10", "chamfer_mean", "chamfer_median",
+        "rot_acc5",
+        "rot_acc10",
+        "rot_acc45",
+        "rot_mean",
+        "rot_median",
+        "trans_acc5",
+        "trans_acc10",
+        "trans_acc25",
+        "trans_mean",
+        "trans_median",
+        "chamfer_acc1",
+        "chamfer_acc5",
+        "chamfer_acc10",
+        "chamfer_mean",
+        "chamfer_median",
     ];
     let idx = names.iter().map(|n| col(n)).collect::<Result<Vec<_>>>()?;
     lines
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            let num = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).ok_or_else(|| Error::format(path, format!("bad row `{l}`")));
+            let num = |i: usize| {
+                f.get(i)
+                    .and_then(|s| s.parse::<f64>().ok())
+                    .ok_or_else(|| Error::format(path, format!("bad row `{l}`")))
+            };
             let mut values = [0.0; 15];
             for (v, &i) in values.iter_mut().zip(&idx) {
                 *v = num(i)?;
@@ -99,7 +136,14 @@ pub fn render(rows: &[Row], format: Format) -> String {
             out.push_str(&format!("|---|---|---|---|{}\n", "---|".repeat(15)));
             for r in rows {
                 let v: Vec<String> = r.values.iter().map(|&x| fmt(x)).collect();
-                out.push_str(&format!("| {} | {} | {} | {} | {} |\n", r.method, r.train_set, r.source, pairs(r), v.join(" | ")));
+                out.push_str(&format!(
+                    "| {} | {} | {} | {} | {} |\n",
+                    r.method,
+                    r.train_set,
+                    r.source,
+                    pairs(r),
+                    v.join(" | ")
+                ));
             }
         }
         Format::Csv => {
@@ -115,7 +159,13 @@ pub fn render(rows: &[Row], format: Format) -> String {
             for r in rows {
                 let v: Vec<String> = r.values.iter().map(|&x| fmt(x)).collect();
                 let esc = |s: &str| s.replace('&', "\\&").replace('_', "\\_");
-                out.push_str(&format!("{} & {} & {} & {} \\\\\n", esc(&r.method), esc(&r.train_set), r.source, v.join(" & ")));
+                out.push_str(&format!(
+                    "{} & {} & {} & {} \\\\\n",
+                    esc(&r.method),
+                    esc(&r.train_set),
+                    r.source,
+                    v.join(" & ")
+                ));
             }
             out.push_str("\\hline\n\\end{tabular}\n");
         }
