@@ -17,7 +17,13 @@ pub fn shared_path(rel: &str) -> Option<PathBuf> {
     match shared_dir().map(|d| d.join(rel)) {
         Some(p) if p.exists() => Some(p),
         _ => {
-            eprintln!("skipped: shared data `{rel}` not found (set MBF_SHARED or place ../shared)");
+            // Written to the real stderr, not eprintln!, so the test harness's output
+            // capture does not hide that a test skipped (a failed write there has nowhere to go).
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "skipped: shared data `{rel}` not found (set MBF_SHARED or place ../shared)"
+            );
             None
         }
     }
