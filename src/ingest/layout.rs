@@ -122,15 +122,9 @@ pub fn discover(root: &Path, choice: DatasetChoice) -> Result<Vec<SceneSource>> 
 /// FNV-1a over every input file's path, size and mtime plus the options: a rerun on the
 /// same inputs reuses the earlier tables; any changed file invalidates them.
 pub fn fingerprint(scenes: &[SceneSource], opts: &IngestOptions) -> Result<String> {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut feed = |bytes: &[u8]| {
-        for b in bytes {
-            h ^= *b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    };
-    feed(env!("CARGO_PKG_VERSION").as_bytes());
-    feed(format!("{opts:?}").as_bytes());
+    let mut h = crate::io::Fnv::default();
+    h.bytes(env!("CARGO_PKG_VERSION").as_bytes());
+    h.bytes(format!("{opts:?}").as_bytes());
     let mut files = Vec::new();
     for s in scenes {
         collect_files(&s.dir, &mut files)?;
@@ -139,9 +133,9 @@ pub fn fingerprint(scenes: &[SceneSource], opts: &IngestOptions) -> Result<Strin
     for f in files {
         let m = std::fs::metadata(&f).map_err(|e| Error::io(&f, e))?;
         let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
-        feed(format!("{}|{}|{:?}\n", f.display(), m.len(), mtime).as_bytes());
+        h.bytes(format!("{}|{}|{:?}\n", f.display(), m.len(), mtime).as_bytes());
     }
-    Ok(format!("{h:016x}"))
+    Ok(h.hex())
 }
 
 fn collect_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {

@@ -78,16 +78,30 @@ pub struct Marker {
     pub rejects: Vec<(String, i64, String)>,
 }
 
-/// FNV-1a over 8-byte words (shard files are hundreds of MB; bytewise is too slow).
-fn fnv64(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let words = bytes.chunks_exact(8);
-    let tail = words.remainder();
-    for w in words.map(|w| u64::from_le_bytes(w.try_into().expect("8 bytes"))).chain(tail.iter().map(|&b| b as u64)) {
-        h ^= w;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+/// Size and FNV-1a (over 8-byte words) of a file, streamed: shard files are hundreds of
+/// MB and must not be held in memory to be checked.
+fn file_hash(path: &Path) -> Result<(u64, String)> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut h = crate::io::Fnv::default();
+    let mut buf = vec![0u8; 1 << 20];
+    let (mut len, mut fill) = (0u64, 0usize);
+    loop {
+        let n = f.read(&mut buf[fill..]).map_err(|e| Error::io(path, e))?;
+        fill += n;
+        len += n as u64;
+        // Hash whole words; carry a partial word over to the next read.
+        let whole = if n == 0 { fill } else { fill - fill % 8 };
+        let words = buf[..whole].chunks_exact(8);
+        let tail = words.remainder();
+        words.for_each(|w| h.word(u64::from_le_bytes(w.try_into().expect("8 bytes"))));
+        h.bytes(tail);
+        buf.copy_within(whole..fill, 0);
+        fill -= whole;
+        if n == 0 {
+            return Ok((len, h.hex()));
+        }
     }
-    format!("{h:016x}")
 }
 
 fn marker_path(dir: &Path, file: &str) -> PathBuf {
@@ -98,13 +112,12 @@ fn marker_path(dir: &Path, file: &str) -> PathBuf {
 /// from these inputs (None for either skips that check).
 fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&str>) -> Option<Marker> {
     let m: Marker = crate::io::read_json(&marker_path(dir, file)).ok()?;
-    let bytes = std::fs::read(dir.join(file)).ok()?;
     let same = |want: Option<&str>, got: &str| want.is_none_or(|w| w == got);
-    (same(settings, &m.settings)
-        && same(inputs, &m.inputs)
-        && m.bytes == bytes.len() as u64
-        && m.fnv64 == fnv64(&bytes))
-    .then_some(m)
+    if !(same(settings, &m.settings) && same(inputs, &m.inputs)) {
+        return None;
+    }
+    let (len, hash) = file_hash(&dir.join(file)).ok()?;
+    (m.bytes == len && m.fnv64 == hash).then_some(m)
 }
 
 /// Paths, sizes and mtimes of the files a unit reads.
@@ -124,7 +137,9 @@ fn unit_inputs(u: &Unit, frames: &[FrameRecord]) -> String {
             text.push_str(&format!("{}|{:?}|{:?}\n", p.display(), meta.map(|m| m.len()), mtime));
         }
     }
-    fnv64(text.as_bytes())
+    let mut h = crate::io::Fnv::default();
+    h.bytes(text.as_bytes());
+    h.hex()
 }
 
 fn units(frames: &[FrameRecord], used: &BTreeMap<Split, BTreeSet<usize>>, per_file: usize) -> Vec<Unit> {
@@ -335,12 +350,12 @@ fn write_unit(
         // Every frame failed: an empty table keeps the unit accounted for.
         None => write_table(&path, &shard::to_batch(&[])?, row_group)?,
     }
-    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let (bytes, fnv64) = file_hash(&path)?;
     let m = Marker {
         file: u.file.clone(),
         split: u.split,
-        bytes: bytes.len() as u64,
-        fnv64: fnv64(&bytes),
+        bytes,
+        fnv64,
         settings,
         inputs: unit_inputs(u, frames),
         frames: done,
@@ -431,5 +446,26 @@ pub fn verify(work: &Path) -> Result<String> {
         Ok(format!("verify: {} files, {} frames: all consistent", by_file.len(), index.num_rows()))
     } else {
         Err(Error::format(&dir, format!("{} problems:\n  {}", problems.len(), problems.join("\n  "))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn streamed_file_hash_equals_hashing_the_whole_buffer() {
+        let dir = tempfile::tempdir().unwrap();
+        for len in [0usize, 5, 8, (1 << 20) + 13, 3 << 20] {
+            let bytes: Vec<u8> = (0..len).map(|i| (i * 31 % 251) as u8).collect();
+            let p = dir.path().join("f");
+            std::fs::write(&p, &bytes).unwrap();
+            let mut h = crate::io::Fnv::default();
+            let words = bytes.chunks_exact(8);
+            let tail = words.remainder();
+            words.for_each(|w| h.word(u64::from_le_bytes(w.try_into().unwrap())));
+            h.bytes(tail);
+            assert_eq!(file_hash(&p).unwrap(), (len as u64, h.hex()), "len {len}");
+        }
     }
 }
