@@ -89,15 +89,26 @@ fn pq_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Parquet { path: path.to_owned(), reason: e.to_string() }
 }
 
-fn props(row_group: usize) -> WriterProperties {
-    WriterProperties::builder()
+fn props(schema: &Schema, row_group: usize) -> WriterProperties {
+    let mut b = WriterProperties::builder()
         // Level 1: the shards' bulk (coordinates, indices) gains little from higher levels,
         // and compression is on prepare's critical path.
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")))
         .set_max_row_group_row_count(Some(row_group.max(1)))
         // Point coordinates and indices are nearly all distinct: dictionaries only cost time.
-        .set_dictionary_enabled(false)
-        .build()
+        .set_dictionary_enabled(false);
+    // Index lists (neighbour tables) hold nearby ids: delta bit-packing shrinks them
+    // before zstd sees them.
+    for f in schema.fields() {
+        if let DataType::List(item) = f.data_type() {
+            if item.data_type() == &DataType::Int32 {
+                let path =
+                    parquet::schema::types::ColumnPath::new(vec![f.name().clone(), "list".into(), item.name().clone()]);
+                b = b.set_column_encoding(path, parquet::basic::Encoding::DELTA_BINARY_PACKED);
+            }
+        }
+    }
+    b.build()
 }
 
 /// Writes one table (zstd level 1, row groups of `row_group` rows) through a temporary file.
@@ -122,7 +133,8 @@ impl StreamingWriter {
         }
         let tmp = crate::io::tmp_path(path);
         let f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let w = ArrowWriter::try_new(f, schema, Some(props(row_group))).map_err(|e| pq_err(path, e))?;
+        let props = props(&schema, row_group);
+        let w = ArrowWriter::try_new(f, schema, Some(props)).map_err(|e| pq_err(path, e))?;
         Ok(StreamingWriter { path: path.to_owned(), tmp, w: Some(w) })
     }
 
