@@ -248,11 +248,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             merge_index,
         } => {
             if let Some(work) = merge_index {
-                let n = prep::run::merge_index(&work)?;
-                println!(
-                    "prepare: index of {n} frames -> {}",
-                    prep::run::shards_dir(&work).join(prep::run::INDEX_FILE).display()
-                );
+                match prep::run::merge_index(&work)? {
+                    prep::run::IndexState::Complete(n) => println!(
+                        "prepare: index of {n} frames -> {}",
+                        prep::run::shards_dir(&work).join(prep::run::INDEX_FILE).display()
+                    ),
+                    prep::run::IndexState::Waiting { missing, planned, first } => anyhow::bail!(
+                        "{missing} of {planned} planned shard files are not finished yet (first: {first}); \
+                         rerun the missing shards, then merge again"
+                    ),
+                }
             } else if verify {
                 println!("{}", prep::run::verify(&out)?);
             } else {

@@ -73,7 +73,7 @@ fn tables_match_brute_force_and_reader_round_trips() {
     let cfg = &s.settings["test/3dmatch"];
     assert_eq!(cfg.limits, [37, 18, 22]);
     for f in frames.iter().take(2) {
-        assert_eq!(store.get(&f.scene, f.frame_id).unwrap(), *f, "random access equals the table row");
+        assert_eq!(store.get(&f.sequence, f.frame_id).unwrap(), *f, "random access equals the table row");
         assert_eq!(f.depth.len(), SIZE * SIZE);
         for l in 0..3 {
             let r = cfg.radii[l];
@@ -125,7 +125,7 @@ fn tables_match_brute_force_and_reader_round_trips() {
         }
     }
     // Prefetching yields the same frames in order.
-    let keys: Vec<_> = frames.iter().map(|f| (f.scene.clone(), f.frame_id)).collect();
+    let keys: Vec<_> = frames.iter().map(|f| (f.sequence.clone(), f.frame_id)).collect();
     let got: Vec<_> = store.prefetch(keys, 2).map(|r| r.unwrap()).collect();
     assert_eq!(got, frames);
     assert!(run::verify(&work).unwrap().contains("all consistent"));
@@ -154,7 +154,7 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
         assert_eq!(s.index_complete, i == 2, "the index completes with the last shard");
     }
     assert_eq!(differing(&shard_bytes(&sharded), &reference), Vec::<String>::new());
-    run::merge_index(&sharded).unwrap();
+    assert!(matches!(run::merge_index(&sharded).unwrap(), run::IndexState::Complete(n) if n > 0));
     let idx = |w: &Path| std::fs::read(shards_dir(w).join(run::INDEX_FILE)).unwrap();
     assert_eq!(idx(&sharded), idx(&whole));
 

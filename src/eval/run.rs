@@ -7,6 +7,7 @@ use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
 use crate::io::parquet::{read_table, write_table, TableBuilder};
 use crate::pairs::{self, PairRecord};
+use crate::prep::pyramid::filter_holes;
 use crate::prep::reader::ShardStore;
 use crate::rng::Rng;
 use rayon::prelude::*;
@@ -78,10 +79,6 @@ pub struct EvalRow {
     pub fitting_ms: f64,
 }
 
-fn points_without_holes(p: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    crate::prep::pyramid::filter_holes(p)
-}
-
 pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
     let Some(baseline) = opts.method.baseline() else {
         return Err(Error::Invalid(format!("method `{}` is not built yet in this version", opts.method.name())));
@@ -91,8 +88,10 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
         pairs.truncate(n);
     }
     let store = ShardStore::open(work)?;
-    let missing: Vec<&PairRecord> =
-        pairs.iter().filter(|p| !store.contains(&p.scene, p.frame0) || !store.contains(&p.scene, p.frame1)).collect();
+    let missing: Vec<&PairRecord> = pairs
+        .iter()
+        .filter(|p| !store.contains(&p.sequence, p.frame0) || !store.contains(&p.sequence, p.frame1))
+        .collect();
     if let Some(p) = missing.first() {
         return Err(Error::Invalid(format!(
             "{} of {} `{}` pairs have unprepared frames (first: {} {}/{}); run `mbf-pipe prepare --splits {}`",
@@ -109,9 +108,9 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
     let rows = pairs
         .par_iter()
         .map(|p| {
-            let f0 = store.get(&p.scene, p.frame0)?;
-            let f1 = store.get(&p.scene, p.frame1)?;
-            let (src, dst) = (points_without_holes(&f0.img_pts[0]), points_without_holes(&f1.img_pts[0]));
+            let f0 = store.get(&p.sequence, p.frame0)?;
+            let f1 = store.get(&p.sequence, p.frame1)?;
+            let (src, dst) = (filter_holes(&f0.img_pts[0]), filter_holes(&f1.img_pts[0]));
             // A per-pair stream: results do not depend on scheduling.
             let seed = Rng::derive(opts.seed, p.pair_id).next_u64();
             let t = Instant::now();

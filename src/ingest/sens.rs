@@ -118,10 +118,6 @@ impl SensReader {
         Ok(SensReader { cur, header, next: 0 })
     }
 
-    pub fn path(&self) -> &Path {
-        &self.cur.path
-    }
-
     fn read_frame(&mut self) -> Result<SensFrame> {
         let index = self.next;
         let offset = self.cur.pos;

@@ -26,7 +26,7 @@ pub struct PairRecord {
     pub sequence: String,
     pub frame0: i64,
     pub frame1: i64,
-    /// Rows of the two frames in `frames.parquet` (None for imported pairs).
+    /// Rows of the two frames in `frames.parquet` (None in manifests written without them).
     pub row0: Option<usize>,
     pub row1: Option<usize>,
     /// Maps view-0 camera coordinates into view-1 camera coordinates (x1 = R x0 + t).
@@ -72,8 +72,14 @@ pub fn build_pairs(frames: &[FrameRecord], rows: &[usize], split: Split) -> Vec<
             });
         }
     }
-    if split == Split::Valid && out.first().is_some_and(|p| p.dataset == Dataset::ScanNet) {
-        out = out.into_iter().step_by(SCANNET_VALID_KEEP_EVERY).collect();
+    if split == Split::Valid {
+        // Only ScanNet's valid pairs are thinned; a mixed root keeps every 3DMatch pair.
+        let mut n = 0;
+        out.retain(|p| {
+            let keep = p.dataset != Dataset::ScanNet || n % SCANNET_VALID_KEEP_EVERY == 0;
+            n += (p.dataset == Dataset::ScanNet) as usize;
+            keep
+        });
     }
     for (i, p) in out.iter_mut().enumerate() {
         p.pair_id = i as u64;
@@ -173,6 +179,12 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
     }
     for list in &opts.pair_lists {
         let name = list.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "pairs".into());
+        if Split::ALL.iter().any(|s| s.as_str() == name) {
+            return Err(Error::format(
+                list,
+                format!("a pair list named `{name}` would replace the {name} split's manifest; rename it"),
+            ));
+        }
         let (pairs, rej) = superglue::import(list, &frames)?;
         rejects.extend(rej);
         table::write_manifest(&manifest_path(work, &name), &pairs)?;
@@ -214,5 +226,39 @@ mod tests {
         }
         assert!(pair_positions(40, Split::Test).is_empty());
         assert_eq!(pair_positions(41, Split::Test), vec![(20, 0)]);
+    }
+
+    fn frames(dataset: Dataset, sequence: &str, n: usize) -> Vec<FrameRecord> {
+        let k = crate::geom::Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 };
+        (0..n)
+            .map(|i| FrameRecord {
+                dataset,
+                scene: sequence.into(),
+                sequence: sequence.into(),
+                frame_id: i as i64,
+                source: ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose: "p".into() },
+                color_k: k,
+                depth_k: k,
+                color_size: (1, 1),
+                depth_size: (1, 1),
+                depth_scale: 1000.0,
+                pose: Pose::identity(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn only_scannet_valid_pairs_are_thinned() {
+        // 3DMatch "a" first: 401 frames -> 21 strided entries -> 19 pairs, all kept;
+        // ScanNet "b": 19 pairs -> every 10th: 2 kept (its 1st and 11th).
+        let mut f = frames(Dataset::ThreeDMatch, "a", 401);
+        f.extend(frames(Dataset::ScanNet, "b", 401));
+        let rows: Vec<usize> = (0..f.len()).collect();
+        let p = build_pairs(&f, &rows, Split::Valid);
+        let count = |d| p.iter().filter(|x| x.dataset == d).count();
+        assert_eq!((count(Dataset::ThreeDMatch), count(Dataset::ScanNet)), (19, 2));
+        let b: Vec<i64> = p.iter().filter(|x| x.dataset == Dataset::ScanNet).map(|x| x.frame1).collect();
+        assert_eq!(b, vec![0, 200]);
+        assert_eq!(p.iter().map(|x| x.pair_id).collect::<Vec<_>>(), (0..21).collect::<Vec<u64>>());
     }
 }

@@ -1,4 +1,4 @@
-//! Random access to prepared frames by (scene, frame id), and an ordered prefetcher
+//! Random access to prepared frames by (sequence, frame id), and an ordered prefetcher
 //! that loads ahead on background threads (what train and eval read from).
 
 use super::frame::PreparedFrame;
@@ -22,9 +22,9 @@ impl ShardStore {
     pub fn open(work: &Path) -> Result<Self> {
         let dir = shards_dir(work);
         let t = read_table(&dir.join(INDEX_FILE))?;
-        let (scene, id, file, row) = (t.str("scene")?, t.i64("frame_id")?, t.str("file")?, t.i64("row")?);
+        let (seq, id, file, row) = (t.str("sequence")?, t.i64("frame_id")?, t.str("file")?, t.i64("row")?);
         let index = (0..t.num_rows())
-            .map(|i| ((scene.value(i).to_owned(), id.value(i)), (file.value(i).to_owned(), row.value(i) as usize)))
+            .map(|i| ((seq.value(i).to_owned(), id.value(i)), (file.value(i).to_owned(), row.value(i) as usize)))
             .collect();
         Ok(ShardStore { dir, index })
     }
@@ -35,14 +35,15 @@ impl ShardStore {
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
     }
-    pub fn contains(&self, scene: &str, frame_id: i64) -> bool {
-        self.index.contains_key(&(scene.to_owned(), frame_id))
+    /// Frame ids restart in every 3DMatch `seq-XX`: the sequence, not the scene, is the key.
+    pub fn contains(&self, sequence: &str, frame_id: i64) -> bool {
+        self.index.contains_key(&(sequence.to_owned(), frame_id))
     }
 
     /// Reads one frame: only the row group holding it is decoded.
-    pub fn get(&self, scene: &str, frame_id: i64) -> Result<PreparedFrame> {
-        let (file, row) = self.index.get(&(scene.to_owned(), frame_id)).ok_or_else(|| {
-            Error::format(self.dir.join(INDEX_FILE), format!("frame {scene}/{frame_id} was not prepared"))
+    pub fn get(&self, sequence: &str, frame_id: i64) -> Result<PreparedFrame> {
+        let (file, row) = self.index.get(&(sequence.to_owned(), frame_id)).ok_or_else(|| {
+            Error::format(self.dir.join(INDEX_FILE), format!("frame {sequence}/{frame_id} was not prepared"))
         })?;
         let path = self.dir.join(file);
         let pq = |e: parquet::errors::ParquetError| Error::Parquet { path: path.clone(), reason: e.to_string() };
@@ -66,10 +67,10 @@ impl ShardStore {
             .map_err(|e| Error::Parquet { path: path.clone(), reason: e.to_string() })?;
         let one = Table { path: path.clone(), batch: batch.slice(row - start, 1) };
         let frame = shard::from_table(&one)?.pop().expect("one row");
-        if frame.scene != scene || frame.frame_id != frame_id {
+        if frame.sequence != sequence || frame.frame_id != frame_id {
             return Err(Error::format(
                 &path,
-                format!("row {row} holds {}/{}, index says {scene}/{frame_id}", frame.scene, frame.frame_id),
+                format!("row {row} holds {}/{}, index says {sequence}/{frame_id}", frame.sequence, frame.frame_id),
             ));
         }
         Ok(frame)

@@ -73,8 +73,9 @@ pub struct Marker {
     pub settings: String,
     /// Fingerprint of the unit's input files (paths, sizes, mtimes): changed data is redone.
     pub inputs: String,
-    /// (scene, frame_id) per row, in row order.
-    pub frames: Vec<(String, i64)>,
+    /// (scene, sequence, frame_id) per row, in row order.
+    pub frames: Vec<(String, String, i64)>,
+    /// (file at fault, frame_id, reason) per frame that could not be prepared.
     pub rejects: Vec<(String, i64, String)>,
 }
 
@@ -275,7 +276,7 @@ pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSum
         rejects += m.rejects.len();
     }
     progress.finish_and_clear();
-    let index_complete = merge_index(work).is_ok();
+    let index_complete = matches!(merge_index(work)?, IndexState::Complete(_));
     let secs = t0.elapsed().as_secs_f64();
     let summary = PrepareSummary {
         version: env!("CARGO_PKG_VERSION").into(),
@@ -334,12 +335,15 @@ fn write_unit(
             progress.inc(1);
             match res {
                 Ok(p) => ok.push(p),
-                Err(e) => rejects.push((frames[r].scene.clone(), frames[r].frame_id, e.to_string())),
+                Err(e) => {
+                    let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(&frames[r]));
+                    rejects.push((at, frames[r].frame_id, e.to_string()))
+                }
             }
         }
         if !ok.is_empty() {
             pending = Some(shard::to_batch(&ok)?);
-            done.extend(ok.into_iter().map(|p| (p.scene, p.frame_id)));
+            done.extend(ok.into_iter().map(|p| (p.scene, p.sequence, p.frame_id)));
         }
     }
     if let Some(b) = pending {
@@ -379,33 +383,46 @@ fn remove_stale_temporaries(dir: &Path, file: &str) -> Result<()> {
     Ok(())
 }
 
-/// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from every valid marker.
-/// Fails, writing nothing, while some unit of the plan has no marker yet.
-pub fn merge_index(work: &Path) -> Result<usize> {
+fn source_path(f: &FrameRecord) -> String {
+    match &f.source {
+        ingest::FrameSource::Files { depth, .. } => depth.display().to_string(),
+        ingest::FrameSource::Sens { file, .. } => file.display().to_string(),
+    }
+}
+
+/// What [`merge_index`] found.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum IndexState {
+    /// The index holds this many frames.
+    Complete(usize),
+    /// Planned files without a valid marker yet (other runners still working).
+    Waiting { missing: usize, planned: usize, first: String },
+}
+
+/// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from the markers of the
+/// planned files, each checked against its file's size and hash. Writes nothing while some
+/// planned file is unfinished; markers outside the plan (an earlier layout) are ignored.
+pub fn merge_index(work: &Path) -> Result<IndexState> {
     let dir = shards_dir(work);
-    let mut markers: Vec<Marker> = Vec::new();
-    for e in std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))? {
-        let p = e.map_err(|e| Error::io(&dir, e))?.path();
-        if p.extension().is_some_and(|x| x == "done") {
-            markers.push(crate::io::read_json(&p)?);
+    let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;
+    let mut markers = Vec::new();
+    let mut missing = Vec::new();
+    for f in &plan {
+        match valid_marker(&dir, f, None, None) {
+            Some(m) => markers.push(m),
+            None => missing.push(f.clone()),
         }
     }
-    markers.sort_by(|a, b| a.file.cmp(&b.file));
-    let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;
-    let have: BTreeSet<&str> = markers.iter().map(|m| m.file.as_str()).collect();
-    let missing: Vec<&String> = plan.iter().filter(|f| !have.contains(f.as_str())).collect();
-    if !missing.is_empty() {
-        return Err(Error::format(
-            &dir,
-            format!("{} of {} shard files not finished yet (first: {})", missing.len(), plan.len(), missing[0]),
-        ));
+    if let Some(first) = missing.first() {
+        return Ok(IndexState::Waiting { missing: missing.len(), planned: plan.len(), first: first.clone() });
     }
-    let rows: Vec<(&Marker, usize, &(String, i64))> =
+    let rows: Vec<(&Marker, usize, &(String, String, i64))> =
         markers.iter().flat_map(|m| m.frames.iter().enumerate().map(move |(i, f)| (m, i, f))).collect();
     let batch = TableBuilder::new()
         .str("split", rows.iter().map(|r| r.0.split.as_str()))
         .str("scene", rows.iter().map(|r| r.2 .0.as_str()))
-        .i64("frame_id", rows.iter().map(|r| r.2 .1))
+        .str("sequence", rows.iter().map(|r| r.2 .1.as_str()))
+        .i64("frame_id", rows.iter().map(|r| r.2 .2))
         .str("file", rows.iter().map(|r| r.0.file.as_str()))
         .i64("row", rows.iter().map(|r| r.1 as i64))
         .finish()?;
@@ -415,7 +432,7 @@ pub fn merge_index(work: &Path) -> Result<usize> {
         .flat_map(|m| m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())))
         .collect();
     ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
-    Ok(rows.len())
+    Ok(IndexState::Complete(rows.len()))
 }
 
 /// Checks every shard file against its marker and every index row against its file.
@@ -423,7 +440,7 @@ pub fn verify(work: &Path) -> Result<String> {
     let dir = shards_dir(work);
     let index = read_table(&dir.join(INDEX_FILE))?;
     let (files, rows, scenes, ids) =
-        (index.str("file")?, index.i64("row")?, index.str("scene")?, index.i64("frame_id")?);
+        (index.str("file")?, index.i64("row")?, index.str("sequence")?, index.i64("frame_id")?);
     let mut by_file: BTreeMap<&str, Vec<(usize, &str, i64)>> = BTreeMap::new();
     for i in 0..index.num_rows() {
         by_file.entry(files.value(i)).or_default().push((rows.value(i) as usize, scenes.value(i), ids.value(i)));
@@ -435,7 +452,7 @@ pub fn verify(work: &Path) -> Result<String> {
             continue;
         }
         let t = read_table(&dir.join(file))?;
-        let (sc, id) = (t.str("scene")?, t.i64("frame_id")?);
+        let (sc, id) = (t.str("sequence")?, t.i64("frame_id")?);
         for &(row, scene, fid) in entries {
             if row >= t.num_rows() || sc.value(row) != scene || id.value(row) != fid {
                 problems.push(format!("{}: row {row} is not {scene}/{fid}", dir.join(file).display()));

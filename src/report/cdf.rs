@@ -25,11 +25,12 @@ fn register_font() -> bool {
 }
 
 /// The fraction of pairs with error <= x as a step polyline from (0, 0): each value
-/// adds a vertical step of 1/n.
+/// adds a vertical step of 1/n. Non-finite errors count as failures (never reached), as in
+/// Table 1's accuracies.
 pub fn cdf(mut values: Vec<f64>) -> Vec<(f64, f64)> {
+    let n = values.len() as f64;
     values.retain(|v| v.is_finite());
     values.sort_by(f64::total_cmp);
-    let n = values.len() as f64;
     let mut out = vec![(0.0, 0.0)];
     for (i, &v) in values.iter().enumerate() {
         out.push((v, i as f64 / n));
@@ -112,18 +113,10 @@ mod tests {
 
     #[test]
     fn cdf_steps_and_png() {
-        let third = 1.0 / 3.0;
+        // The NaN counts in the denominator: the curve tops out at 3 of 4.
         assert_eq!(
             cdf(vec![3.0, 1.0, f64::NAN, 2.0]),
-            vec![
-                (0.0, 0.0),
-                (1.0, 0.0),
-                (1.0, third),
-                (2.0, third),
-                (2.0, 2.0 * third),
-                (3.0, 2.0 * third),
-                (3.0, 1.0)
-            ]
+            vec![(0.0, 0.0), (1.0, 0.0), (1.0, 0.25), (2.0, 0.25), (2.0, 0.5), (3.0, 0.5), (3.0, 0.75)]
         );
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("cdf.png");
