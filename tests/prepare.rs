@@ -207,3 +207,42 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     let redone = differing(&shard_bytes(&whole), &reference);
     assert_eq!(redone, vec!["valid-00000.parquet.done".to_string()]);
 }
+
+#[test]
+fn frames_of_two_sequences_with_the_same_ids_stay_apart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
+    let cfg = SynthConfig {
+        layout: SynthLayout::ThreeDMatch,
+        scenes: 1,
+        frames: 41,
+        seed: 2,
+        depth_size: (160, 120),
+        ..SynthConfig::default()
+    };
+    synthesize(&cfg, &root).unwrap();
+    // A second sequence whose frame ids restart at 0, with different depth (0.5 m nearer).
+    let (a, b) = (root.join("scene0000_00/seq-01"), root.join("scene0000_00/seq-02"));
+    std::fs::create_dir(&b).unwrap();
+    for e in std::fs::read_dir(&a).unwrap() {
+        let p = e.unwrap().path();
+        let to = b.join(p.file_name().unwrap());
+        if p.to_string_lossy().ends_with("depth.png") {
+            let img = image::open(&p).unwrap().into_luma16();
+            let nearer = image::ImageBuffer::from_fn(img.width(), img.height(), |x, y| {
+                image::Luma([img.get_pixel(x, y)[0].saturating_sub(500)])
+            });
+            image::DynamicImage::ImageLuma16(nearer).save(&to).unwrap();
+        } else {
+            std::fs::copy(&p, &to).unwrap();
+        }
+    }
+    let pairs = mbf_pipe::pairs::PairsOptions { split_file: Some(root.join("splits.txt")), ..Default::default() };
+    run::run(&root, &work, &PrepareOptions { pairs, splits: vec![Split::Test], ..opts() }).unwrap();
+    let store = ShardStore::open(&work).unwrap();
+    assert_eq!(store.len(), 4, "frames 20 and 0 of both sequences");
+    let f1 = store.get("scene0000_00_seq-01", 0).unwrap();
+    let f2 = store.get("scene0000_00_seq-02", 0).unwrap();
+    assert_eq!((f1.sequence.as_str(), f2.sequence.as_str()), ("scene0000_00_seq-01", "scene0000_00_seq-02"));
+    assert_ne!(f1.depth, f2.depth);
+}
