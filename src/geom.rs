@@ -1,6 +1,6 @@
 //! Camera geometry shared by every stage: pinhole intrinsics and rigid poses.
 
-use nalgebra::{Matrix3, Matrix4};
+use nalgebra::{Matrix3, Matrix4, Vector3};
 
 /// Pinhole intrinsics in pixels (x right, y down, pixel centres at +0.5).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -16,11 +16,6 @@ impl Intrinsics {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
 
-    /// Reads the upper-left 3x3 block of a 3x3 or 4x4 matrix.
-    pub fn from_matrix_rows(m: &[[f64; 3]; 3]) -> Self {
-        Intrinsics { fx: m[0][0], fy: m[1][1], cx: m[0][2], cy: m[1][2] }
-    }
-
     /// The same camera seen in an image scaled by `s` (both axes).
     pub fn scaled(&self, s: f64) -> Self {
         Intrinsics { fx: self.fx * s, fy: self.fy * s, cx: self.cx * s, cy: self.cy * s }
@@ -29,6 +24,20 @@ impl Intrinsics {
 
 /// A rigid 4x4 camera-to-world transform, f64.
 pub type Pose = Matrix4<f64>;
+
+/// The rigid transform x -> R x + t.
+pub fn rigid(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
+    let mut p = Pose::identity();
+    p.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
+    p.fixed_view_mut::<3, 1>(0, 3).copy_from(t);
+    p
+}
+
+/// A rotation of `deg` degrees about `axis` (any length), then translation `t`.
+pub fn axis_angle_pose(axis: Vector3<f64>, deg: f64, t: Vector3<f64>) -> Pose {
+    let r = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), deg.to_radians());
+    rigid(r.matrix(), &t)
+}
 
 /// Relative transform mapping camera-`a` coordinates into camera-`b` coordinates,
 /// given both camera-to-world poses: `inv(P_b) * P_a` (reference spec 1.3).
@@ -40,10 +49,7 @@ pub fn relative_pose(p_a: &Pose, p_b: &Pose) -> Pose {
 pub fn rigid_inverse(p: &Pose) -> Pose {
     let r = p.fixed_view::<3, 3>(0, 0).transpose();
     let t = -(r * p.fixed_view::<3, 1>(0, 3));
-    let mut out = Pose::identity();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    out
+    rigid(&r, &t)
 }
 
 /// The 12 numbers of the upper 3x4 block, row-major (R|t).
@@ -60,14 +66,11 @@ pub fn pose_3x4_row_major(p: &Pose) -> [f64; 12] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Rotation3, Vector3};
+    use nalgebra::Vector3;
 
+    /// Axis-angle in radians, as these cases were written.
     fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Pose {
-        let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
-        let mut p = Pose::identity();
-        p.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
-        p.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-        p
+        axis_angle_pose(axis, angle.to_degrees(), t)
     }
 
     #[test]

@@ -83,15 +83,8 @@ fn view1_sq_distances(points0: &[[f32; 3]], points1: &[[f32; 3]], pred: &Pose, g
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Rotation3, Unit, Vector3};
-
-    fn pose(axis: Vector3<f64>, deg: f64, t: Vector3<f64>) -> Pose {
-        let r = Rotation3::from_axis_angle(&Unit::new_normalize(axis), deg.to_radians());
-        let mut p = Pose::identity();
-        p.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
-        p.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-        p
-    }
+    use crate::geom::axis_angle_pose as pose;
+    use nalgebra::Vector3;
 
     #[test]
     fn rotation_and_translation_errors_on_hand_made_cases() {

@@ -28,12 +28,6 @@ impl TensorFile {
         SafeTensors::deserialize(&self.bytes).expect("validated in open")
     }
 
-    pub fn names(&self) -> Vec<String> {
-        let mut n: Vec<String> = self.st().names().into_iter().map(|s| s.to_string()).collect();
-        n.sort();
-        n
-    }
-
     fn raw(&self, name: &str) -> Result<(Dtype, Vec<usize>, Vec<u8>)> {
         let st = self.st();
         let t = st.tensor(name).map_err(|e| Error::format(&self.path, format!("tensor `{name}`: {e}")))?;

@@ -21,13 +21,6 @@ pub struct IndexTable {
 }
 
 impl IndexTable {
-    pub fn rows(&self) -> usize {
-        if self.width == 0 {
-            0
-        } else {
-            self.idx.len() / self.width
-        }
-    }
     pub fn row(&self, i: usize) -> &[i32] {
         &self.idx[i * self.width..(i + 1) * self.width]
     }
@@ -86,13 +79,6 @@ impl CellGrid {
         g.start = start;
         g.sorted = sorted;
         g
-    }
-
-    pub fn len(&self) -> usize {
-        self.sorted.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.sorted.is_empty()
     }
 
     fn cell_of(&self, p: &[f32; 3]) -> usize {

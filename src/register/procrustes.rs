@@ -18,9 +18,7 @@ pub fn weighted_procrustes(p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64]) -> Pose {
         h + ((Vector3::from(*x) - xm) * w) * ((Vector3::from(*y) - ym) * w).transpose()
     });
     let Some(r) = rotation(&h) else { return Pose::identity() };
-    let mut rt = Pose::identity();
-    rt.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    rt.fixed_view_mut::<3, 1>(0, 3).copy_from(&(ym - r * xm));
+    let rt = crate::geom::rigid(&r, &(ym - r * xm));
     if rt.iter().all(|v| v.is_finite()) {
         rt
     } else {
@@ -54,14 +52,9 @@ pub(crate) mod tests {
     pub(crate) fn random_pose(rng: &mut Rng) -> Pose {
         let axis = Unit::new_normalize(Vector3::new(rng.normal(), rng.normal(), rng.normal()));
         let r = Rotation3::from_axis_angle(&axis, rng.range(0.0, std::f64::consts::PI));
-        let mut p = Pose::identity();
-        p.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
-        p.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-            rng.range(-1.0, 1.0),
-        ));
-        p
+        // Translation drawn after the rotation, x then y then z.
+        let (x, y, z) = (rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0));
+        crate::geom::rigid(r.matrix(), &Vector3::new(x, y, z))
     }
 
     pub(crate) fn apply(rt: &Pose, x: &[f64; 3]) -> [f64; 3] {

@@ -95,10 +95,7 @@ pub fn generate(scene: &Scene, frames: usize, rng: &mut Rng) -> Vec<Pose> {
                 height + s,
             );
             let r = look_rotation(heading + yaw.sin(f), pitch0 + pitch.cos(f), roll.sin(f));
-            let mut pose = Pose::identity();
-            pose.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-            pose.fixed_view_mut::<3, 1>(0, 3).copy_from(&position);
-            pose
+            crate::geom::rigid(&r, &position)
         })
         .collect()
 }

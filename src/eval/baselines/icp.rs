@@ -76,11 +76,8 @@ pub fn icp_point_to_plane(src: &[[f32; 3]], dst: &[[f32; 3]], init: &Pose, cfg: 
             b += jac * (p - q).dot(&n);
         }
         let x = a.cholesky()?.solve(&(-b));
-        let mut step = Pose::identity();
         let omega = Vector3::new(x[0], x[1], x[2]);
-        step.fixed_view_mut::<3, 3>(0, 0).copy_from(Rotation3::new(omega).matrix());
-        step.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(x[3], x[4], x[5]));
-        Some(step)
+        Some(crate::geom::rigid(Rotation3::new(omega).matrix(), &Vector3::new(x[3], x[4], x[5])))
     })
 }
 

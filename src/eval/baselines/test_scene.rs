@@ -1,18 +1,12 @@
 //! A synthetic room corner with boxes, ray cast into two 128x128 depth views, for the
 //! baseline tests: realistic partial overlap and resampling, unlike a transformed copy.
 
-use nalgebra::{Rotation3, Unit, Vector3};
+use nalgebra::{Rotation3, Vector3};
 
 use crate::geom::{rigid_inverse, Pose};
 use crate::rng::Rng;
 
-pub fn pose(axis: Vector3<f64>, deg: f64, t: Vector3<f64>) -> Pose {
-    let r = Rotation3::from_axis_angle(&Unit::new_normalize(axis), deg.to_radians());
-    let mut p = Pose::identity();
-    p.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
-    p.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    p
-}
+pub use crate::geom::axis_angle_pose as pose;
 
 /// An oriented box: centre, half extents, yaw about the vertical (y) axis.
 struct Cuboid {
