@@ -9,6 +9,7 @@ pub mod geom;
 pub mod image;
 pub mod ingest;
 pub mod io;
+pub mod model;
 pub mod pairs;
 pub mod pipeline;
 pub mod prep;

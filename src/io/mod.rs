@@ -67,6 +67,9 @@ impl Fnv {
     pub fn bytes(&mut self, b: &[u8]) {
         b.iter().for_each(|&x| self.word(x as u64));
     }
+    pub fn value(&self) -> u64 {
+        self.0
+    }
     pub fn hex(&self) -> String {
         format!("{:016x}", self.0)
     }

@@ -1,0 +1,90 @@
+//! Which network: the full PointMBF or one of the paper's ablations (Tables 2, 3, 4, 6).
+//! Every variant is this one config read by the same model code.
+
+use serde::{Deserialize, Serialize};
+
+/// BatchNorm2d statistics at inference.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum BnMode {
+    /// Running statistics (model.eval()): the default, and what validation uses.
+    Eval,
+    /// Statistics of each view's batch tensor, as the reference test.py runs (it never calls
+    /// model.eval()); training always uses these.
+    Batch,
+}
+
+/// The four fusion points: encoder stages s0, s1, s2 and decoder stage u0.
+pub const STAGES: [&str; 4] = ["ds_0", "ds_1", "ds_2", "up_0"];
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetConfig {
+    /// The visual (ResNet18 U-Net) branch.
+    pub visual: bool,
+    /// The geometric (KPFCN) branch.
+    pub geometric: bool,
+    /// Depth as a 4th input channel of the visual branch (Table 2, "Visual (RGB-D)").
+    pub rgbd_input: bool,
+    /// Bidirectional fusion at each of STAGES.
+    pub fuse: [bool; 4],
+    /// Geometric-to-visual direction of the fusion (point features into the image).
+    pub g2v: bool,
+    /// Visual-to-geometric direction (image features into the points).
+    pub v2g: bool,
+    /// Add the fused features to the branch's own (true) or replace them (Table 2, "wo res").
+    pub residual: bool,
+    /// The final per-pixel concat + Linear(64 -> 32); without it the visual branch's output
+    /// (or the geometric one's, gathered per pixel, in a geometric-only net) is the descriptor.
+    pub final_concat: bool,
+    /// Image neighbours per point read by V2G (the i2p table's first columns): 16 in training,
+    /// 32 at test. None reads the table's full width.
+    pub k_v2g: Option<usize>,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        NetConfig {
+            visual: true,
+            geometric: true,
+            rgbd_input: false,
+            fuse: [true; 4],
+            g2v: true,
+            v2g: true,
+            residual: true,
+            final_concat: true,
+            k_v2g: None,
+        }
+    }
+}
+
+/// The named variants, as `--variant` spells them.
+pub const VARIANTS: [&str; 11] =
+    ["full", "visual", "geometric", "rgbd", "cat", "no-residual", "encoder", "decoder", "no-concat", "v2g", "g2v"];
+
+impl NetConfig {
+    pub fn variant(name: &str) -> Option<NetConfig> {
+        let full = NetConfig::default();
+        let no_fusion = NetConfig { fuse: [false; 4], ..full.clone() };
+        Some(match name {
+            "full" => full,
+            // UR&R-like: the visual branch alone.
+            "visual" => NetConfig { geometric: false, final_concat: false, ..no_fusion },
+            "geometric" => NetConfig { visual: false, final_concat: false, ..no_fusion },
+            "rgbd" => NetConfig { geometric: false, rgbd_input: true, final_concat: false, ..no_fusion },
+            "cat" => no_fusion,
+            "no-residual" => NetConfig { residual: false, ..full },
+            "encoder" => NetConfig { fuse: [true, true, true, false], ..full },
+            "decoder" => NetConfig { fuse: [false, false, false, true], ..full },
+            "no-concat" => NetConfig { final_concat: false, ..full },
+            "v2g" => NetConfig { g2v: false, ..full },
+            "g2v" => NetConfig { v2g: false, ..full },
+            _ => return None,
+        })
+    }
+
+    /// Fusion runs at stage `s` in the directions asked for (both branches present).
+    pub fn fuses(&self, s: usize) -> bool {
+        self.visual && self.geometric && self.fuse[s] && (self.g2v || self.v2g)
+    }
+}

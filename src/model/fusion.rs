@@ -1,0 +1,73 @@
+//! Bidirectional fusion (reference.md 3.3). Both directions read the stage's pre-fusion
+//! features; the caller adds (or, without the residual, substitutes) their outputs.
+
+use super::batch::{Level, Table};
+use super::kpconv::Unary;
+use super::ops::gather::{gather_max, gather_rows};
+use super::visual::{BatchNorm, Conv2d, ConvInit};
+use super::Ctx;
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// [S, C, H, W] -> [S H W, C] (slot-major pixel rows, as the cross-modal tables index them).
+pub fn image_rows(x: &Tensor) -> Result<Tensor> {
+    let (s, c, h, w) = x.dims4()?;
+    x.reshape((s, c, h * w))?.transpose(1, 2)?.contiguous()?.reshape((s * h * w, c))
+}
+
+/// The inverse of [`image_rows`].
+pub fn rows_image(x: &Tensor, s: usize, h: usize, w: usize) -> Result<Tensor> {
+    let c = x.dim(1)?;
+    x.reshape((s, h * w, c))?.transpose(1, 2)?.contiguous()?.reshape((s, c, h, w))
+}
+
+/// Geometric -> visual: gather each pixel's nearest point feature, unary to the image
+/// width, concat with the image feature, 1x1 conv + BN + ReLU.
+pub struct G2v {
+    unary: Unary,
+    conv: Conv2d,
+    bn: BatchNorm,
+}
+
+impl G2v {
+    pub fn new(c_img: usize, c_pt: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(G2v {
+            unary: Unary::new(c_pt, c_img, true, &vb.pp(0))?,
+            conv: Conv2d::new(2 * c_img, c_img, 1, 1, true, ConvInit::Default, &vb.pp("1.0"))?,
+            bn: BatchNorm::new(c_img, &vb.pp("1.1"))?,
+        })
+    }
+
+    pub fn forward(&self, feat_p: &Tensor, feat_i: &Tensor, lv: &Level, ctx: &Ctx, tag: &str) -> Result<Tensor> {
+        let (s, _, h, w) = feat_i.dims4()?;
+        let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
+        ctx.record(&format!("{tag}.p2i.unary"), &mapped);
+        let cat = Tensor::cat(&[feat_i, &rows_image(&mapped, s, h, w)?], 1)?;
+        let fused = self.bn.forward(&self.conv.forward(&cat)?, ctx)?.relu()?;
+        ctx.record(&format!("{tag}.p2i.fused"), &fused);
+        Ok(fused)
+    }
+}
+
+/// Visual -> geometric: max over each point's K image neighbours, unary to the point width,
+/// concat with the point feature, unary.
+pub struct V2g {
+    unary: Unary,
+    fuse: Unary,
+}
+
+impl V2g {
+    pub fn new(c_img: usize, c_pt: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(V2g { unary: Unary::new(c_img, c_pt, true, &vb.pp(0))?, fuse: Unary::new(2 * c_pt, c_pt, true, &vb.pp(1))? })
+    }
+
+    pub fn forward(&self, feat_p: &Tensor, feat_i: &Tensor, i2p: &Table, ctx: &Ctx, tag: &str) -> Result<Tensor> {
+        let pooled = gather_max(&image_rows(feat_i)?, &i2p.idx, i2p.width)?;
+        ctx.record(&format!("{tag}.i2p.maxpool"), &pooled);
+        let mapped = self.unary.forward(&pooled)?;
+        ctx.record(&format!("{tag}.i2p.unary"), &mapped);
+        let fused = self.fuse.forward(&Tensor::cat(&[feat_p, &mapped], 1)?)?;
+        ctx.record(&format!("{tag}.i2p.fused"), &fused);
+        Ok(fused)
+    }
+}

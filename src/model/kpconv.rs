@@ -1,0 +1,202 @@
+//! The geometric branch (reference.md 3.2): KPFCN with rigid KPConv, the whole-batch
+//! instance norm, ResNet bottlenecks, strided blocks and nearest up-sampling.
+
+use super::batch::{Level, Table};
+use super::ops::gather::{gather_max, gather_rows, KpAggregate};
+use super::params::KERNEL_POINTS;
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// KPConv influence extent relative to the layer radius (KP_extent / conv_radius = 2 / 2.5).
+const EXTENT: f32 = 0.8;
+const LEAKY: f64 = 0.1;
+const IN_EPS: f64 = 1e-5;
+
+/// The reference's "batch norm" of point features: InstanceNorm1d over all rows of the
+/// stacked batch, per channel (biased variance, no affine).
+pub fn instance_norm(x: &Tensor) -> Result<Tensor> {
+    let xt = x.t()?.contiguous()?;
+    let mu = xt.mean_keepdim(D::Minus1)?;
+    let xc = xt.broadcast_sub(&mu)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    xc.broadcast_div(&(var + IN_EPS)?.sqrt()?)?.t()?.contiguous()
+}
+
+pub fn leaky(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::leaky_relu(x, LEAKY)
+}
+
+/// A bias-free Linear, PyTorch layout [out, in], default init U(+-1/sqrt(in)).
+pub struct Linear {
+    w: Tensor,
+    b: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(cin: usize, cout: usize, bias: bool, vb: &VarBuilder) -> Result<Self> {
+        let bound = (cin as f64).powf(-0.5);
+        let hint = Init::Uniform { lo: -bound, up: bound };
+        let w = vb.get_with_hints((cout, cin), "weight", hint)?;
+        let b = if bias { Some(vb.get_with_hints(cout, "bias", hint)?) } else { None };
+        Ok(Linear { w, b })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.matmul(&self.w.t()?)?;
+        match &self.b {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}
+
+/// UnaryBlock: Linear (no bias) -> instance norm -> LeakyReLU(0.1) (optional).
+pub struct Unary {
+    lin: Linear,
+    relu: bool,
+}
+
+impl Unary {
+    pub fn new(cin: usize, cout: usize, relu: bool, vb: &VarBuilder) -> Result<Self> {
+        Ok(Unary { lin: Linear::new(cin, cout, false, &vb.pp("mlp"))?, relu })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = instance_norm(&self.lin.forward(x)?)?;
+        if self.relu {
+            leaky(&y)
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+/// Rigid KPConv with linear influence; the sum over kernel points is one matmul of the
+/// aggregated [N, M C] neighbourhoods with the weights as [M C, O].
+pub struct KpConv {
+    w: Tensor,
+    kernel: Vec<[f32; 3]>,
+    extent: f32,
+}
+
+impl KpConv {
+    pub fn new(cin: usize, cout: usize, radius: f64, vb: &VarBuilder) -> Result<Self> {
+        let m = 15;
+        // torch's kaiming_uniform(a = sqrt 5) on a [M, Cin, Cout] tensor: fan_in = Cin * Cout.
+        let bound = ((cin * cout) as f64).powf(-0.5);
+        let w = vb.get_with_hints((m, cin, cout), "weights", Init::Uniform { lo: -bound, up: bound })?;
+        let kp = vb.get_with_hints((m, 3), KERNEL_POINTS, Init::Const(radius))?.detach();
+        let kernel = kp.to_dtype(DType::F32)?.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
+        Ok(KpConv { w: w.reshape((m * cin, cout))?, kernel, extent: EXTENT * radius as f32 })
+    }
+
+    /// Influences [N, K, M] of each query's neighbours on the kernel points (f32, as the
+    /// reference: the shadow neighbour sits at 1e6 and so has none).
+    fn influences(&self, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Vec<f32> {
+        let (k, m) = (t.width, self.kernel.len());
+        let mut h = vec![0f32; queries.len() * k * m];
+        h.par_chunks_mut(k * m).zip(queries.par_iter()).enumerate().for_each(|(i, (hi, q))| {
+            for j in 0..k {
+                let Some(s) = supports.get(t.idx[i * k + j] as usize) else { continue };
+                let d = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
+                for (mi, kp) in self.kernel.iter().enumerate() {
+                    let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
+                    let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+                    hi[j * m + mi] = (1.0 - dist / self.extent).max(0.0);
+                }
+            }
+        });
+        h
+    }
+
+    /// out = sum_m W_m^T (sum_nb h x_nb), divided by the count of neighbours whose feature
+    /// row sums to > 0 (at least 1): the reference's normalisation, quirk included.
+    pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
+        let infl = Arc::new(self.influences(queries, supports, t));
+        let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
+        let agg = x.contiguous()?.apply_op1(op)?;
+        let y = agg.matmul(&self.w)?;
+        let counts = positive_counts(x, t)?;
+        y.broadcast_div(&Tensor::from_vec(counts, (queries.len(), 1), &Device::Cpu)?.to_dtype(x.dtype())?)
+    }
+}
+
+/// Per query: max(1, number of neighbours whose feature row sums to > 0).
+fn positive_counts(x: &Tensor, t: &Table) -> Result<Vec<f32>> {
+    let sums: Vec<f64> = x.detach().to_dtype(DType::F64)?.sum(1)?.to_vec1()?;
+    Ok(t.idx
+        .chunks(t.width.max(1))
+        .map(|row| row.iter().filter(|&&j| sums.get(j as usize).is_some_and(|&s| s > 0.0)).count().max(1) as f32)
+        .collect())
+}
+
+/// simple block: KPConv -> norm -> LeakyReLU.
+pub struct Simple {
+    conv: KpConv,
+}
+
+impl Simple {
+    pub fn new(cin: usize, cout: usize, radius: f64, vb: &VarBuilder) -> Result<Self> {
+        Ok(Simple { conv: KpConv::new(cin, cout, radius, &vb.pp("KPConv"))? })
+    }
+
+    pub fn forward(&self, x: &Tensor, lv: &Level) -> Result<Tensor> {
+        leaky(&instance_norm(&self.conv.forward(x, &lv.points, &lv.points, &lv.conv)?)?)
+    }
+}
+
+/// resnetb / resnetb_strided: bottleneck unary -> KPConv -> unary, plus a (max-pooled when
+/// strided) shortcut, then LeakyReLU.
+pub struct Resnetb {
+    unary1: Option<Unary>,
+    conv: KpConv,
+    unary2: Unary,
+    shortcut: Option<Unary>,
+    strided: bool,
+}
+
+impl Resnetb {
+    pub fn new(cin: usize, cout: usize, radius: f64, strided: bool, vb: &VarBuilder) -> Result<Self> {
+        let mid = cout / 4;
+        Ok(Resnetb {
+            unary1: if cin != mid { Some(Unary::new(cin, mid, true, &vb.pp("unary1"))?) } else { None },
+            conv: KpConv::new(mid, mid, radius, &vb.pp("KPConv"))?,
+            unary2: Unary::new(mid, cout, false, &vb.pp("unary2"))?,
+            shortcut: if cin != cout { Some(Unary::new(cin, cout, false, &vb.pp("unary_shortcut"))?) } else { None },
+            strided,
+        })
+    }
+
+    /// `lv` is the block's input level; a strided block outputs at `next`.
+    pub fn forward(&self, x: &Tensor, lv: &Level, next: Option<&Level>) -> Result<Tensor> {
+        let y = match &self.unary1 {
+            Some(u) => u.forward(x)?,
+            None => x.clone(),
+        };
+        let (y, short) = match (self.strided, next) {
+            (true, Some(nx)) => {
+                let pool = lv
+                    .pool
+                    .as_ref()
+                    .ok_or_else(|| candle_core::Error::Msg("strided block without pooling table".into()))?;
+                (self.conv.forward(&y, &nx.points, &lv.points, pool)?, gather_max(x, &pool.idx, pool.width)?)
+            }
+            (true, None) => candle_core::bail!("strided block needs the next level"),
+            (false, _) => (self.conv.forward(&y, &lv.points, &lv.points, &lv.conv)?, x.clone()),
+        };
+        let y = self.unary2.forward(&leaky(&instance_norm(&y)?)?)?;
+        let short = match &self.shortcut {
+            Some(u) => u.forward(&short)?,
+            None => short,
+        };
+        leaky(&(y + short)?)
+    }
+}
+
+/// nearest_upsample: each fine point copies its nearest coarse point's features (zero if none).
+pub fn nearest_upsample(x: &Tensor, fine: &Level) -> Result<Tensor> {
+    let up = fine.up.as_ref().ok_or_else(|| candle_core::Error::Msg("level has no up-sampling table".into()))?;
+    gather_rows(x, up)
+}

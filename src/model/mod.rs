@@ -1,0 +1,54 @@
+//! The PointMBF network (reference.md section 3) in candle: a struct per block built from a
+//! VarBuilder whose paths are the reference's state_dict keys.
+
+pub mod batch;
+pub mod config;
+pub mod fusion;
+pub mod kpconv;
+pub mod net;
+pub mod ops;
+pub mod params;
+pub mod visual;
+
+pub use config::{BnMode, NetConfig};
+
+use candle_core::Tensor;
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+
+/// What one forward pass does besides computing: the BatchNorm mode, whether it trains
+/// (queuing running-statistics updates), and an optional record of intermediates by the
+/// golden files' names.
+pub struct Ctx {
+    pub bn: BnMode,
+    pub training: bool,
+    /// Views per pair: BatchNorm batch statistics are taken per view group.
+    pub views_per_pair: usize,
+    record: Option<RefCell<BTreeMap<String, Tensor>>>,
+    pub bn_updates: RefCell<Vec<(String, Tensor)>>,
+}
+
+impl Ctx {
+    pub fn inference(bn: BnMode) -> Self {
+        Ctx { bn, training: false, views_per_pair: 2, record: None, bn_updates: RefCell::new(Vec::new()) }
+    }
+
+    pub fn training() -> Self {
+        Ctx { training: true, ..Ctx::inference(BnMode::Batch) }
+    }
+
+    /// Inference that keeps every named intermediate.
+    pub fn recording(bn: BnMode) -> Self {
+        Ctx { record: Some(RefCell::new(BTreeMap::new())), ..Ctx::inference(bn) }
+    }
+
+    pub fn record(&self, name: &str, t: &Tensor) {
+        if let Some(r) = &self.record {
+            r.borrow_mut().insert(name.to_string(), t.clone());
+        }
+    }
+
+    pub fn recorded(&self) -> BTreeMap<String, Tensor> {
+        self.record.as_ref().map(|r| r.borrow().clone()).unwrap_or_default()
+    }
+}

@@ -1,0 +1,240 @@
+//! PCReg_KPURes18_MSF: the two branches, their fusion at s0, s1, s2 and u0, and the final
+//! per-pixel concat + Linear(64 -> 32) (reference.md 3.3-3.4). Variable paths are the
+//! reference's state_dict keys.
+
+use super::batch::NetBatch;
+use super::fusion::{image_rows, G2v, V2g};
+use super::kpconv::{nearest_upsample, Linear, Resnetb, Simple, Unary};
+use super::ops::gather::gather_rows;
+use super::visual::{ConvBlock, Layer, UpBlock};
+use super::{Ctx, NetConfig};
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// Per-level KPConv radius r_l = 0.025 * 2.5 * 2^l.
+const RADII: [f64; 3] = [0.0625, 0.125, 0.25];
+/// (image channels, point channels, geometric level) at each fusion stage.
+const STAGE_DIMS: [(usize, usize, usize); 4] = [(64, 128, 0), (128, 256, 1), (256, 512, 2), (128, 256, 1)];
+const TAGS: [&str; 4] = ["pre", "ds0", "ds1", "up0"];
+pub const FEAT_DIM: usize = 32;
+
+struct Visual {
+    inconv: ConvBlock,
+    layer1: Layer,
+    layer2: Layer,
+    layer3: Layer,
+    up1: UpBlock,
+    up2: UpBlock,
+    outconv: ConvBlock,
+}
+
+struct Geometric {
+    pre: (Simple, Resnetb),
+    ds0: [Resnetb; 3],
+    ds1: [Resnetb; 3],
+    up0: Unary,
+    up1: Linear,
+}
+
+pub struct PointMbf {
+    cfg: NetConfig,
+    visual: Option<Visual>,
+    geometric: Option<Geometric>,
+    g2v: [Option<G2v>; 4],
+    v2g: [Option<V2g>; 4],
+    map: Option<Linear>,
+}
+
+impl PointMbf {
+    pub fn new(cfg: &NetConfig, vb: &VarBuilder) -> Result<Self> {
+        if !cfg.visual && !cfg.geometric {
+            candle_core::bail!("a network needs the visual or the geometric branch");
+        }
+        let visual = match cfg.visual {
+            true => Some(Visual {
+                inconv: ConvBlock::new(if cfg.rgbd_input { 4 } else { 3 }, 64, 3, true, &vb.pp("cnn_pre_stages.0"))?,
+                layer1: Layer::new(64, 64, 1, &vb.pp("cnn_pre_stages.1"))?,
+                layer2: Layer::new(64, 128, 2, &vb.pp("cnn_ds_0"))?,
+                layer3: Layer::new(128, 256, 2, &vb.pp("cnn_ds_1"))?,
+                up1: UpBlock::new(384, 128, &vb.pp("cnn_up_0"))?,
+                up2: UpBlock::new(192, 64, &vb.pp("cnn_up_1.0"))?,
+                outconv: ConvBlock::new(64, FEAT_DIM, 1, false, &vb.pp("cnn_up_1.1"))?,
+            }),
+            false => None,
+        };
+        let geometric = match cfg.geometric {
+            true => {
+                let (p, d0, d1) = (vb.pp("pcd_pre_stages"), vb.pp("pcd_ds_0"), vb.pp("pcd_ds_1"));
+                let r = RADII;
+                Some(Geometric {
+                    pre: (Simple::new(1, 64, r[0], &p.pp(0))?, Resnetb::new(64, 128, r[0], false, &p.pp(1))?),
+                    ds0: [
+                        Resnetb::new(128, 128, r[0], true, &d0.pp(0))?,
+                        Resnetb::new(128, 256, r[1], false, &d0.pp(1))?,
+                        Resnetb::new(256, 256, r[1], false, &d0.pp(2))?,
+                    ],
+                    ds1: [
+                        Resnetb::new(256, 256, r[1], true, &d1.pp(0))?,
+                        Resnetb::new(256, 512, r[2], false, &d1.pp(1))?,
+                        Resnetb::new(512, 512, r[2], false, &d1.pp(2))?,
+                    ],
+                    up0: Unary::new(768, 256, true, &vb.pp("pcd_up_0.1"))?,
+                    up1: Linear::new(384, FEAT_DIM, false, &vb.pp("pcd_up_1.1.mlp"))?,
+                })
+            }
+            false => None,
+        };
+        let mut g2v: [Option<G2v>; 4] = Default::default();
+        let mut v2g: [Option<V2g>; 4] = Default::default();
+        for (s, &(ci, cp, _)) in STAGE_DIMS.iter().enumerate() {
+            if cfg.fuses(s) {
+                let name = super::config::STAGES[s];
+                if cfg.g2v {
+                    g2v[s] = Some(G2v::new(ci, cp, &vb.pp(format!("fuse_p2i_{name}")))?);
+                }
+                if cfg.v2g {
+                    v2g[s] = Some(V2g::new(ci, cp, &vb.pp(format!("fuse_i2p_{name}")))?);
+                }
+            }
+        }
+        let map = match cfg.final_concat && cfg.visual && cfg.geometric {
+            true => Some(Linear::new(2 * FEAT_DIM, FEAT_DIM, true, &vb.pp("map.map"))?),
+            false => None,
+        };
+        Ok(PointMbf { cfg: cfg.clone(), visual, geometric, g2v, v2g, map })
+    }
+
+    pub fn config(&self) -> &NetConfig {
+        &self.cfg
+    }
+
+    /// Fusion at stage `s`, in place on both branches' features.
+    fn fuse(&self, s: usize, b: &NetBatch, fp: &mut Option<Tensor>, fi: &mut Option<Tensor>, ctx: &Ctx) -> Result<()> {
+        let tag = TAGS[s];
+        if let (Some(p), Some(i)) = (fp.as_ref(), fi.as_ref()) {
+            let lv = &b.levels[STAGE_DIMS[s].2];
+            let di = self.g2v[s].as_ref().map(|m| m.forward(p, i, lv, ctx, tag)).transpose()?;
+            let i2p = match self.cfg.k_v2g {
+                Some(k) => lv.i2p.truncate(k),
+                None => lv.i2p.clone(),
+            };
+            let dp = self.v2g[s].as_ref().map(|m| m.forward(p, i, &i2p, ctx, tag)).transpose()?;
+            let merge = |x: &Tensor, d: Option<Tensor>| -> Result<Tensor> {
+                match (d, self.cfg.residual) {
+                    (Some(d), true) => x + d,
+                    (Some(d), false) => Ok(d),
+                    (None, _) => Ok(x.clone()),
+                }
+            };
+            *fi = Some(merge(i, di)?);
+            *fp = Some(merge(p, dp)?);
+        }
+        if let Some(p) = fp.as_ref() {
+            ctx.record(&format!("{tag}.out.feat_p"), p);
+        }
+        if let Some(i) = fi.as_ref() {
+            ctx.record(&format!("{tag}.out.feat_i"), i);
+        }
+        Ok(())
+    }
+
+    /// Per-pixel descriptors [2B, H W, 32] (slot-major, pixel v W + u), not normalised.
+    pub fn forward(&self, b: &NetBatch, ctx: &Ctx) -> Result<Tensor> {
+        let lv = &b.levels;
+        let input = match self.cfg.rgbd_input {
+            true => Tensor::cat(&[&b.rgb, &b.depth], 1)?,
+            false => b.rgb.clone(),
+        };
+        // Stage s0.
+        let mut fi = match &self.visual {
+            Some(v) => {
+                let x = v.inconv.forward(&input, ctx)?;
+                ctx.record("pre.cnn.inconv", &x);
+                let x = v.layer1.forward(&x, ctx)?;
+                ctx.record("pre.cnn.layer1", &x);
+                Some(x)
+            }
+            None => None,
+        };
+        let mut fp = match &self.geometric {
+            Some(g) => {
+                let ones = Tensor::ones((lv[0].points.len(), 1), b.rgb.dtype(), b.rgb.device())?;
+                let x = g.pre.0.forward(&ones, &lv[0])?;
+                ctx.record("pre.pcd.block0", &x);
+                let x = g.pre.1.forward(&x, &lv[0], None)?;
+                ctx.record("pre.pcd.block1", &x);
+                Some(x)
+            }
+            None => None,
+        };
+        self.fuse(0, b, &mut fp, &mut fi, ctx)?;
+        let (skip_i0, skip_p0) = (fi.clone(), fp.clone());
+        self.down(1, b, &mut fp, &mut fi, ctx)?;
+        // Decoder skips are the fused encoder features.
+        let (skip_i1, skip_p1) = (fi.clone(), fp.clone());
+        self.down(2, b, &mut fp, &mut fi, ctx)?;
+        // Stage u0.
+        if let (Some(v), Some(x), Some(skip)) = (&self.visual, fi.as_ref(), skip_i1.as_ref()) {
+            let (y, up) = v.up1.forward(x, skip, ctx)?;
+            ctx.record("up0.cnn.interp", &up);
+            ctx.record("up0.cnn.up1", &y);
+            fi = Some(y);
+        }
+        if let (Some(g), Some(x), Some(skip)) = (&self.geometric, fp.as_ref(), skip_p1.as_ref()) {
+            let y = g.up0.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[1])?, skip], 1)?)?;
+            ctx.record("up0.pcd.dec1", &y);
+            fp = Some(y);
+        }
+        self.fuse(3, b, &mut fp, &mut fi, ctx)?;
+        // Stage u1 (no fusion) and the final per-pixel descriptor.
+        let img = match (&self.visual, fi.as_ref(), skip_i0.as_ref()) {
+            (Some(v), Some(x), Some(skip)) => {
+                let (y, _) = v.up2.forward(x, skip, ctx)?;
+                ctx.record("up1.cnn.up2", &y);
+                let y = v.outconv.forward(&y, ctx)?;
+                ctx.record("up1.cnn.outconv", &y);
+                Some(image_rows(&y)?)
+            }
+            _ => None,
+        };
+        let pix = match (&self.geometric, fp.as_ref(), skip_p0.as_ref()) {
+            (Some(g), Some(x), Some(skip)) => {
+                let y = g.up1.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[0])?, skip], 1)?)?;
+                ctx.record("up1.pcd.dec3", &y);
+                Some(gather_rows(&y, &lv[0].p2i)?)
+            }
+            _ => None,
+        };
+        let f = match (img, pix, &self.map) {
+            (Some(i), Some(p), Some(map)) => map.forward(&Tensor::cat(&[&i, &p], 1)?)?,
+            (Some(i), _, _) => i,
+            (None, Some(p), _) => p,
+            (None, None, _) => candle_core::bail!("no branch produced features"),
+        };
+        let f = f.reshape((b.views(), b.size * b.size, FEAT_DIM))?;
+        ctx.record("final.pcs_F", &f);
+        Ok(f)
+    }
+
+    /// Encoder stage s (1 or 2): a strided ResNet layer and three KPFCN blocks, then fusion.
+    fn down(&self, s: usize, b: &NetBatch, fp: &mut Option<Tensor>, fi: &mut Option<Tensor>, ctx: &Ctx) -> Result<()> {
+        let tag = TAGS[s];
+        if let (Some(v), Some(x)) = (&self.visual, fi.as_ref()) {
+            let layer = if s == 1 { &v.layer2 } else { &v.layer3 };
+            let y = layer.forward(x, ctx)?;
+            ctx.record(&format!("{tag}.cnn.layer{}", s + 1), &y);
+            *fi = Some(y);
+        }
+        if let (Some(g), Some(x)) = (&self.geometric, fp.as_ref()) {
+            let blocks = if s == 1 { &g.ds0 } else { &g.ds1 };
+            let mut y = blocks[0].forward(x, &b.levels[s - 1], Some(&b.levels[s]))?;
+            ctx.record(&format!("{tag}.pcd.block{}", 3 * s - 1), &y);
+            for (j, blk) in blocks[1..].iter().enumerate() {
+                y = blk.forward(&y, &b.levels[s], None)?;
+                ctx.record(&format!("{tag}.pcd.block{}", 3 * s + j), &y);
+            }
+            *fp = Some(y);
+        }
+        self.fuse(s, b, fp, fi, ctx)
+    }
+}

@@ -1,0 +1,350 @@
+//! Row gathers over neighbour tables, where an index equal to the row count (the reference's
+//! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
+//! here, since candle's scatter_add backward is broken on the CPU.
+
+use super::{fwd1, Kernel1, Real};
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use std::sync::Arc;
+
+fn rows_cols(shape: &Shape, what: &str) -> Result<(usize, usize)> {
+    match shape.dims() {
+        &[m, c] => Ok((m, c)),
+        d => bail!("{what}: expected a [rows, channels] tensor, got {d:?}"),
+    }
+}
+
+/// out[i] = x[idx[i]] (zero for the shadow index); x is [M, C], out [len(idx), C].
+#[derive(Clone)]
+pub struct GatherRows {
+    pub idx: Arc<Vec<u32>>,
+}
+
+/// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows.
+#[derive(Clone)]
+struct ScatterRows {
+    idx: Arc<Vec<u32>>,
+    rows: usize,
+}
+
+impl Kernel1 for GatherRows {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (m, c) = rows_cols(shape, "gather_rows")?;
+        let mut out = vec![T::zero(); self.idx.len() * c];
+        for (o, &j) in out.chunks_exact_mut(c.max(1)).zip(self.idx.iter()) {
+            let j = j as usize;
+            if j < m {
+                o.copy_from_slice(&x[j * c..(j + 1) * c]);
+            } else if j > m {
+                bail!("gather_rows: index {j} beyond the shadow index {m}");
+            }
+        }
+        Ok((out, Shape::from((self.idx.len(), c))))
+    }
+}
+
+impl Kernel1 for ScatterRows {
+    fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (_, c) = rows_cols(shape, "scatter_rows")?;
+        let mut out = vec![T::zero(); self.rows * c];
+        for (gi, &j) in g.chunks_exact(c.max(1)).zip(self.idx.iter()) {
+            let j = j as usize;
+            if j < self.rows {
+                for (o, &v) in out[j * c..(j + 1) * c].iter_mut().zip(gi) {
+                    *o += v;
+                }
+            }
+        }
+        Ok((out, Shape::from((self.rows, c))))
+    }
+}
+
+impl CustomOp1 for GatherRows {
+    fn name(&self) -> &'static str {
+        "gather_rows"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = ScatterRows { idx: self.idx.clone(), rows: arg.dim(0)? };
+        Ok(Some(g.contiguous()?.apply_op1(op)?))
+    }
+}
+
+impl CustomOp1 for ScatterRows {
+    fn name(&self) -> &'static str {
+        "scatter_rows"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(g.contiguous()?.apply_op1(GatherRows { idx: self.idx.clone() })?))
+    }
+}
+
+/// Rows of `x` [M, C] picked by `idx` (shadow = M gives zeros): [len(idx), C].
+pub fn gather_rows(x: &Tensor, idx: &Arc<Vec<u32>>) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(GatherRows { idx: idx.clone() })
+}
+
+/// out[n, c] = max over the K neighbours j of x[idx[n K + j], c], a shadow neighbour
+/// contributing 0 (it takes part in the max, as the reference's zero padding row does).
+/// The gradient goes to the first maximal neighbour, as torch's max(dim) picks one.
+#[derive(Clone)]
+pub struct GatherMax {
+    pub idx: Arc<Vec<u32>>,
+    pub k: usize,
+}
+
+impl GatherMax {
+    /// The winning neighbour of each output element (u32::MAX: a shadow row won).
+    fn argmax<T: Real>(&self, x: &[T], m: usize, c: usize) -> Vec<u32> {
+        let n = self.idx.len() / self.k.max(1);
+        let mut arg = vec![u32::MAX; n * c];
+        let mut best = vec![T::zero(); c];
+        for i in 0..n {
+            let row = &self.idx[i * self.k..(i + 1) * self.k];
+            let a = &mut arg[i * c..(i + 1) * c];
+            for (jj, &j) in row.iter().enumerate() {
+                let j = j as usize;
+                if j >= m {
+                    for (ch, b) in best.iter_mut().enumerate() {
+                        if jj == 0 || T::zero() > *b {
+                            *b = T::zero();
+                            a[ch] = u32::MAX;
+                        }
+                    }
+                    continue;
+                }
+                let xr = &x[j * c..(j + 1) * c];
+                for ch in 0..c {
+                    if jj == 0 || xr[ch] > best[ch] {
+                        best[ch] = xr[ch];
+                        a[ch] = j as u32;
+                    }
+                }
+            }
+        }
+        arg
+    }
+}
+
+impl Kernel1 for GatherMax {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (m, c) = rows_cols(shape, "gather_max")?;
+        if self.k == 0 || self.idx.len() % self.k != 0 {
+            bail!("gather_max: {} indices are not a multiple of K = {}", self.idx.len(), self.k);
+        }
+        let arg = self.argmax(x, m, c);
+        let out = arg
+            .iter()
+            .enumerate()
+            .map(|(e, &j)| if j == u32::MAX { T::zero() } else { x[j as usize * c + e % c] })
+            .collect();
+        Ok((out, Shape::from((self.idx.len() / self.k, c))))
+    }
+}
+
+/// Backward of [`GatherMax`]: dx[argmax] += g, evaluated at the forward's input.
+struct GatherMaxBwd {
+    op: GatherMax,
+    x: Tensor,
+}
+
+impl Kernel1 for GatherMaxBwd {
+    fn run<T: Real>(&self, g: &[T], _shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (m, c) = rows_cols(self.x.shape(), "gather_max backward")?;
+        let x: Vec<T> = self.x.flatten_all()?.to_vec1()?;
+        let arg = self.op.argmax(&x, m, c);
+        let mut dx = vec![T::zero(); m * c];
+        for (e, (&j, &gv)) in arg.iter().zip(g).enumerate() {
+            if j != u32::MAX {
+                dx[j as usize * c + e % c] += gv;
+            }
+        }
+        Ok((dx, Shape::from((m, c))))
+    }
+}
+
+impl CustomOp1 for GatherMaxBwd {
+    fn name(&self) -> &'static str {
+        "gather_max_bwd"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+impl CustomOp1 for GatherMax {
+    fn name(&self) -> &'static str {
+        "gather_max"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = GatherMaxBwd { op: self.clone(), x: arg.detach() };
+        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+/// Max over K neighbours per row (see [`GatherMax`]); `idx` is [N * K].
+pub fn gather_max(x: &Tensor, idx: &Arc<Vec<u32>>, k: usize) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(GatherMax { idx: idx.clone(), k })
+}
+
+/// KPConv's neighbour aggregation: out[n, m C + c] = sum_j h[n, j, m] x[idx[n K + j], c] for
+/// the M kernel points, h the (sparse) linear influences. The [N, M C] result times the
+/// kernel weights reshaped to [M C, O] is the convolution.
+#[derive(Clone)]
+pub struct KpAggregate {
+    pub idx: Arc<Vec<u32>>,
+    pub k: usize,
+    /// [N, K, M] influences; most are 0 (a neighbour is near few kernel points).
+    pub infl: Arc<Vec<f32>>,
+    pub m: usize,
+}
+
+struct KpAggregateBwd {
+    op: KpAggregate,
+    rows: usize,
+}
+
+impl Kernel1 for KpAggregate {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (rows, c) = rows_cols(shape, "kp_aggregate")?;
+        let (k, m) = (self.k, self.m);
+        let n = self.idx.len() / k.max(1);
+        if self.infl.len() != n * k * m {
+            bail!("kp_aggregate: {} influences for {n} x {k} x {m}", self.infl.len());
+        }
+        let mut out = vec![T::zero(); n * m * c];
+        out.chunks_mut(m * c).enumerate().for_each(|(i, o)| {
+            for j in 0..k {
+                let s = self.idx[i * k + j] as usize;
+                if s >= rows {
+                    continue;
+                }
+                let xs = &x[s * c..(s + 1) * c];
+                for (mi, &h) in self.infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
+                    if h != 0.0 {
+                        let h = T::from_f64(h as f64);
+                        for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(xs) {
+                            *oc += h * xv;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((out, Shape::from((n, m * c))))
+    }
+}
+
+impl Kernel1 for KpAggregateBwd {
+    fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (n, mc) = rows_cols(shape, "kp_aggregate backward")?;
+        let (k, m) = (self.op.k, self.op.m);
+        let c = mc / m;
+        let mut dx = vec![T::zero(); self.rows * c];
+        for i in 0..n {
+            let gi = &g[i * mc..(i + 1) * mc];
+            for j in 0..k {
+                let s = self.op.idx[i * k + j] as usize;
+                if s >= self.rows {
+                    continue;
+                }
+                let d = &mut dx[s * c..(s + 1) * c];
+                for (mi, &h) in self.op.infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
+                    if h != 0.0 {
+                        let h = T::from_f64(h as f64);
+                        for (dv, &gv) in d.iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
+                            *dv += h * gv;
+                        }
+                    }
+                }
+            }
+        }
+        Ok((dx, Shape::from((self.rows, c))))
+    }
+}
+
+impl CustomOp1 for KpAggregateBwd {
+    fn name(&self) -> &'static str {
+        "kp_aggregate_bwd"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+impl CustomOp1 for KpAggregate {
+    fn name(&self) -> &'static str {
+        "kp_aggregate"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = KpAggregateBwd { op: self.clone(), rows: arg.dim(0)? };
+        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ops::gradcheck::{check, uniform};
+
+    fn idx(v: &[u32]) -> Arc<Vec<u32>> {
+        Arc::new(v.to_vec())
+    }
+
+    #[test]
+    fn gather_rows_reads_zero_for_shadow_and_its_gradient_adds_duplicates() {
+        let x = uniform(&[4, 3], -1.0, 1.0, 1);
+        let ids = idx(&[2, 4, 2, 0, 3]);
+        let y: Vec<Vec<f64>> = gather_rows(&x, &ids).unwrap().to_vec2().unwrap();
+        let xv: Vec<Vec<f64>> = x.to_vec2().unwrap();
+        assert_eq!(y[0], xv[2]);
+        assert_eq!(y[1], vec![0.0; 3]);
+        assert_eq!(y[4], xv[3]);
+        check(&[x], |t| gather_rows(&t[0], &ids), 12, 1e-6);
+    }
+
+    #[test]
+    fn gather_max_matches_hand_computed_maxima_and_gradient() {
+        // 3 rows, K = 2: row 1 has a shadow neighbour, so its max is at least 0.
+        let x = Tensor::new(&[[1.0f64, -2.0], [-3.0, -4.0], [0.5, 5.0]], &candle_core::Device::Cpu).unwrap();
+        let ids = idx(&[0, 2, 1, 3, 2, 2]);
+        let y: Vec<Vec<f64>> = gather_max(&x, &ids, 2).unwrap().to_vec2().unwrap();
+        assert_eq!(y, vec![vec![1.0, 5.0], vec![0.0, 0.0], vec![0.5, 5.0]]);
+        // Random data has no ties, so the max is differentiable there.
+        let x = uniform(&[6, 4], -1.0, 1.0, 2);
+        let ids = idx(&[0, 1, 2, 3, 4, 5, 6, 1, 5, 2, 0, 3]);
+        check(&[x], |t| gather_max(&t[0], &ids, 3), 24, 1e-6);
+    }
+
+    #[test]
+    fn kp_aggregate_is_the_weighted_neighbour_sum_and_its_gradient() {
+        let (n, k, m, c) = (3usize, 2usize, 3usize, 2usize);
+        let x = uniform(&[4, c], -1.0, 1.0, 3);
+        let ids = idx(&[0, 1, 3, 4, 2, 2]);
+        let infl: Vec<f32> = (0..n * k * m).map(|i| if i % 4 == 0 { 0.0 } else { 0.1 * i as f32 }).collect();
+        let op = KpAggregate { idx: ids.clone(), k, infl: Arc::new(infl.clone()), m };
+        let y: Vec<Vec<f64>> = x.apply_op1(op.clone()).unwrap().to_vec2().unwrap();
+        let xv: Vec<Vec<f64>> = x.to_vec2().unwrap();
+        for i in 0..n {
+            for mi in 0..m {
+                for ch in 0..c {
+                    let want: f64 = (0..k)
+                        .filter(|&j| (ids[i * k + j] as usize) < 4)
+                        .map(|j| infl[(i * k + j) * m + mi] as f64 * xv[ids[i * k + j] as usize][ch])
+                        .sum();
+                    assert!((y[i][mi * c + ch] - want).abs() < 1e-12);
+                }
+            }
+        }
+        check(&[x], |t| t[0].apply_op1(op.clone()), 8, 1e-6);
+    }
+}

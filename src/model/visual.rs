@@ -1,0 +1,261 @@
+//! The visual branch (reference.md 3.1): a ResNet18 encoder without max pooling and a
+//! bilinear U-Net decoder, on the stacked views [S, C, H, W].
+
+use super::{BnMode, Ctx};
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+/// 2-D convolution weights (+ optional bias), PyTorch layout [out, in, kh, kw].
+pub struct Conv2d {
+    w: Tensor,
+    b: Option<Tensor>,
+    stride: usize,
+    pad: usize,
+}
+
+/// How a conv layer was initialised in the reference: torchvision's ResNet layers use
+/// kaiming_normal(fan_out, relu), everything else PyTorch's default U(+-1/sqrt(fan_in)).
+#[derive(Clone, Copy)]
+pub enum ConvInit {
+    ResNet,
+    Default,
+}
+
+impl Conv2d {
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        bias: bool,
+        init: ConvInit,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
+        let fan_in = (cin * k * k) as f64;
+        let hint = match init {
+            ConvInit::ResNet => Init::Randn { mean: 0.0, stdev: (2.0 / (cout * k * k) as f64).sqrt() },
+            ConvInit::Default => Init::Uniform { lo: -fan_in.powf(-0.5), up: fan_in.powf(-0.5) },
+        };
+        let w = vb.get_with_hints((cout, cin, k, k), "weight", hint)?;
+        let b = match bias {
+            true => Some(vb.get_with_hints(
+                cout,
+                "bias",
+                Init::Uniform { lo: -fan_in.powf(-0.5), up: fan_in.powf(-0.5) },
+            )?),
+            false => None,
+        };
+        Ok(Conv2d { w, b, stride, pad: k / 2 })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = super::ops::conv::conv2d(x, &self.w, self.stride, self.pad)?;
+        match &self.b {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+/// BatchNorm2d. In batch mode the statistics are taken per view group (the reference runs
+/// each view's [B, C, H, W] tensor through the branch on its own), and the running
+/// statistics updates are queued on the context in view order.
+pub struct BatchNorm {
+    name: String,
+    weight: Tensor,
+    bias: Tensor,
+    mean: Tensor,
+    var: Tensor,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl BatchNorm {
+    pub fn new(c: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(BatchNorm {
+            name: vb.prefix(),
+            weight: vb.get_with_hints(c, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(c, "bias", Init::Const(0.0))?,
+            mean: vb.get_with_hints(c, "running_mean", Init::Const(0.0))?.detach(),
+            var: vb.get_with_hints(c, "running_var", Init::Const(1.0))?.detach(),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+        let (s, c, h, w) = x.dims4()?;
+        let per = |t: &Tensor| t.reshape((1, c, 1, 1));
+        match ctx.bn {
+            BnMode::Eval => {
+                let scale = (&self.weight / (&self.var + BN_EPS)?.sqrt()?)?;
+                let shift = (&self.bias - (&self.mean * &scale)?)?;
+                x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)
+            }
+            BnMode::Batch => {
+                let g = ctx.views_per_pair;
+                // [g, C, S/g * H * W]: one row of statistics per (view, channel).
+                let xg = x.reshape((g, s / g, c, h * w))?.transpose(1, 2)?.contiguous()?.reshape((g, c, ()))?;
+                let mu = xg.mean_keepdim(D::Minus1)?;
+                let xc = xg.broadcast_sub(&mu)?;
+                let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+                let y = xc.broadcast_div(&(var.clone() + BN_EPS)?.sqrt()?)?;
+                let y =
+                    y.broadcast_mul(&self.weight.reshape((1, c, 1))?)?.broadcast_add(&self.bias.reshape((1, c, 1))?)?;
+                if ctx.training {
+                    self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
+                }
+                y.reshape((g, c, s / g, h * w))?.transpose(1, 2)?.contiguous()?.reshape((s, c, h, w))
+            }
+        }
+    }
+
+    /// Running statistics after each view group in turn (momentum 0.1, unbiased variance).
+    fn queue_running_update(&self, mu: &Tensor, var: &Tensor, n: f64, ctx: &Ctx) -> Result<()> {
+        let mu: Vec<Vec<f32>> = mu.squeeze(2)?.to_dtype(DType::F32)?.to_vec2()?;
+        let var: Vec<Vec<f32>> = var.squeeze(2)?.to_dtype(DType::F32)?.to_vec2()?;
+        let mut m: Vec<f32> = self.mean.to_dtype(DType::F32)?.to_vec1()?;
+        let mut v: Vec<f32> = self.var.to_dtype(DType::F32)?.to_vec1()?;
+        let unbias = (n / (n - 1.0).max(1.0)) as f32;
+        for (gm, gv) in mu.iter().zip(&var) {
+            for ch in 0..m.len() {
+                m[ch] = (1.0 - BN_MOMENTUM as f32) * m[ch] + BN_MOMENTUM as f32 * gm[ch];
+                v[ch] = (1.0 - BN_MOMENTUM as f32) * v[ch] + BN_MOMENTUM as f32 * gv[ch] * unbias;
+            }
+        }
+        let dev = Device::Cpu;
+        let mut q = ctx.bn_updates.borrow_mut();
+        q.push((format!("{}.running_mean", self.name), Tensor::new(m, &dev)?));
+        q.push((format!("{}.running_var", self.name), Tensor::new(v, &dev)?));
+        Ok(())
+    }
+}
+
+/// conv + BN (+ ReLU): the reference's ConvBlock (inconv, outconv).
+pub struct ConvBlock {
+    conv: Conv2d,
+    bn: BatchNorm,
+    relu: bool,
+}
+
+impl ConvBlock {
+    pub fn new(cin: usize, cout: usize, k: usize, relu: bool, vb: &VarBuilder) -> Result<Self> {
+        Ok(ConvBlock {
+            conv: Conv2d::new(cin, cout, k, 1, false, ConvInit::Default, &vb.pp("conv"))?,
+            bn: BatchNorm::new(cout, &vb.pp("bn"))?,
+            relu,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+        let y = self.bn.forward(&self.conv.forward(x)?, ctx)?;
+        if self.relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+/// torchvision's BasicBlock.
+pub struct BasicBlock {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    downsample: Option<(Conv2d, BatchNorm)>,
+}
+
+impl BasicBlock {
+    pub fn new(cin: usize, cout: usize, stride: usize, vb: &VarBuilder) -> Result<Self> {
+        let downsample = match stride != 1 || cin != cout {
+            true => Some((
+                Conv2d::new(cin, cout, 1, stride, false, ConvInit::ResNet, &vb.pp("downsample.0"))?,
+                BatchNorm::new(cout, &vb.pp("downsample.1"))?,
+            )),
+            false => None,
+        };
+        Ok(BasicBlock {
+            conv1: Conv2d::new(cin, cout, 3, stride, false, ConvInit::ResNet, &vb.pp("conv1"))?,
+            bn1: BatchNorm::new(cout, &vb.pp("bn1"))?,
+            conv2: Conv2d::new(cout, cout, 3, 1, false, ConvInit::ResNet, &vb.pp("conv2"))?,
+            bn2: BatchNorm::new(cout, &vb.pp("bn2"))?,
+            downsample,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+        let y = self.bn1.forward(&self.conv1.forward(x)?, ctx)?.relu()?;
+        let y = self.bn2.forward(&self.conv2.forward(&y)?, ctx)?;
+        let short = match &self.downsample {
+            Some((conv, bn)) => bn.forward(&conv.forward(x)?, ctx)?,
+            None => x.clone(),
+        };
+        (y + short)?.relu()
+    }
+}
+
+/// A ResNet layer: two BasicBlocks, the first possibly strided.
+pub struct Layer(Vec<BasicBlock>);
+
+impl Layer {
+    pub fn new(cin: usize, cout: usize, stride: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(Layer(vec![BasicBlock::new(cin, cout, stride, &vb.pp(0))?, BasicBlock::new(cout, cout, 1, &vb.pp(1))?]))
+    }
+
+    pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+        self.0.iter().try_fold(x.clone(), |x, b| b.forward(&x, ctx))
+    }
+}
+
+/// Decoder step: bilinear x2 (align_corners) of the coarse map, concat with the skip, then
+/// conv3x3 (bias) + BN + PReLU with one shared slope.
+pub struct UpBlock {
+    conv: Conv2d,
+    bn: BatchNorm,
+    slope: Tensor,
+}
+
+impl UpBlock {
+    pub fn new(cin: usize, cout: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(UpBlock {
+            conv: Conv2d::new(cin, cout, 3, 1, true, ConvInit::Default, &vb.pp(0))?,
+            bn: BatchNorm::new(cout, &vb.pp(1))?,
+            slope: vb.pp(2).get_with_hints(1, "weight", Init::Const(0.25))?,
+        })
+    }
+
+    /// Returns the interpolated map too (a recorded intermediate of the reference).
+    pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
+        let up = upsample_bilinear2x(coarse)?;
+        let y = self.bn.forward(&self.conv.forward(&Tensor::cat(&[&up, skip], 1)?)?, ctx)?;
+        let pos = y.relu()?;
+        let neg = (&y - &pos)?.broadcast_mul(&self.slope)?;
+        Ok(((pos + neg)?, up))
+    }
+}
+
+/// The [2n, n] interpolation matrix of bilinear x2 with align_corners=True: output i samples
+/// input position i (n - 1) / (2n - 1).
+fn interp_matrix(n: usize, dtype: DType) -> Result<Tensor> {
+    let m = 2 * n;
+    let mut a = vec![0f64; m * n];
+    for i in 0..m {
+        let src = if m > 1 { i as f64 * (n - 1) as f64 / (m - 1) as f64 } else { 0.0 };
+        let i0 = (src.floor() as usize).min(n - 1);
+        let i1 = (i0 + 1).min(n - 1);
+        let l = src - i0 as f64;
+        a[i * n + i0] += 1.0 - l;
+        a[i * n + i1] += l;
+    }
+    Tensor::from_vec(a, (m, n), &Device::Cpu)?.to_dtype(dtype)
+}
+
+/// Bilinear x2 up-sampling with align_corners=True as two interpolation matrix products
+/// (separable and linear, so candle differentiates it; its own bilinear has no backward).
+pub fn upsample_bilinear2x(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let aw = interp_matrix(w, x.dtype())?.t()?;
+    let ah = interp_matrix(h, x.dtype())?;
+    let y = x.broadcast_matmul(&aw)?;
+    ah.broadcast_left(y.dims()[..2].to_vec())?.matmul(&y.contiguous()?)
+}
