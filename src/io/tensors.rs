@@ -34,6 +34,17 @@ impl TensorFile {
         Ok((t.dtype(), t.shape().to_vec(), t.data().to_vec()))
     }
 
+    /// The names of all tensors, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.st().names().into_iter().map(|s| s.to_string()).collect();
+        v.sort();
+        v
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.st().tensor(name).is_ok()
+    }
+
     /// Any numeric tensor as f64 (f32/f64/i64/i32/u8 stored).
     pub fn f64(&self, name: &str) -> Result<Tensor<f64>> {
         let (dtype, shape, b) = self.raw(name)?;

@@ -4,6 +4,7 @@
 pub mod batch;
 pub mod config;
 pub mod fusion;
+pub mod golden;
 pub mod kpconv;
 pub mod net;
 pub mod ops;
