@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 use mbf_pipe::eval::run::{EvalOptions, Method};
 use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
+use mbf_pipe::model::BnMode;
 use mbf_pipe::pairs::{PairsOptions, ScanNetSplits, Split};
 use mbf_pipe::prep::{self, frame::IntrinsicsSource, run::PrepareOptions};
 use mbf_pipe::report::Format;
@@ -139,9 +140,20 @@ enum Cmd {
         split: String,
         #[arg(long, value_enum)]
         method: Method,
-        /// Model weights (safetensors) for learned methods.
+        /// Model weights (safetensors, reference state_dict names) for learned methods; without
+        /// it the network is untrained (seeded).
         #[arg(long)]
         checkpoint: Option<PathBuf>,
+        /// Network variant (full, visual, geometric, rgbd, cat, no-residual, encoder, decoder,
+        /// no-concat, v2g, g2v); default: the checkpoint's own, else full.
+        #[arg(long)]
+        variant: Option<String>,
+        /// Image neighbours per point in V2G at test (1..32; default the prepared table's 32).
+        #[arg(long)]
+        k_v2g: Option<usize>,
+        /// BatchNorm statistics: running (eval) or per-batch as the reference's test.py.
+        #[arg(long, value_enum, default_value_t = BnMode::Eval)]
+        bn_mode: BnMode,
         #[arg(long, default_value_t = 77)]
         seed: u64,
         /// Only the first N pairs.
@@ -149,6 +161,14 @@ enum Cmd {
         limit: Option<usize>,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Network parity against recorded reference passes, for every case of a directory laid
+    /// out like shared/golden/ (pointmbf_weights.safetensors + <case>_io / _stages / _detail).
+    CheckGolden {
+        dir: PathBuf,
+        /// Largest accepted max-abs difference relative to each tensor's largest magnitude.
+        #[arg(long, default_value_t = mbf_pipe::model::golden::TOLERANCE)]
+        tol: f64,
     },
     /// The paper's tables beside measured rows (from eval tables), and error CDF plots.
     Report {
@@ -279,13 +299,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Cmd::Train => not_built("train")?,
-        Cmd::Eval { work, split, method, checkpoint, seed, limit, out } => {
-            if checkpoint.is_some() {
-                not_built("eval with a checkpoint (the network)")?;
-            }
-            let rows = mbf_pipe::eval::run::evaluate(&work, &EvalOptions { split, method, seed, limit })?;
+        Cmd::Eval { work, split, method, checkpoint, variant, k_v2g, bn_mode, seed, limit, out } => {
+            let opts = EvalOptions { split, method, seed, limit, checkpoint, variant, k_v2g, bn: bn_mode };
+            let rows = mbf_pipe::eval::run::evaluate(&work, &opts)?;
             mbf_pipe::eval::run::write_rows(&out, &rows)?;
             println!("{}", mbf_pipe::pipeline::describe_eval(&rows, &out));
+        }
+        Cmd::CheckGolden { dir, tol } => {
+            let (report, bad) = mbf_pipe::model::golden::check_dir(&dir, tol)?;
+            print!("{report}");
+            if bad > 0 {
+                anyhow::bail!("{bad} recorded tensors differ by more than {tol:e} of their scale");
+            }
         }
         Cmd::Report { evals, table1, format, out, cdf } => {
             if !table1 && cdf.is_none() {

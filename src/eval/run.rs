@@ -6,9 +6,13 @@ use super::metrics::PairMetrics;
 use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
 use crate::io::parquet::{read_table, write_table, TableBuilder};
+use crate::model::infer::{checkpoint_config, Extractor};
+use crate::model::{BnMode, NetConfig};
 use crate::pairs::{self, PairRecord};
 use crate::prep::pyramid::filter_holes;
 use crate::prep::reader::ShardStore;
+use crate::register::correspondences::correspondences;
+use crate::register::ransac::{ransac, RansacConfig};
 use crate::rng::Rng;
 use rayon::prelude::*;
 use std::path::Path;
@@ -57,11 +61,35 @@ pub struct EvalOptions {
     pub seed: u64,
     /// Evaluate only the first N pairs (None = all).
     pub limit: Option<usize>,
+    /// Learned methods: weights (None = an untrained, seeded network).
+    #[serde(default)]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// Learned methods: the network variant (None = the checkpoint's own, else the full model).
+    #[serde(default)]
+    pub variant: Option<String>,
+    /// Learned methods: the V2G neighbourhood at test (None = the prepared table's, 32).
+    #[serde(default)]
+    pub k_v2g: Option<usize>,
+    #[serde(default = "default_bn")]
+    pub bn: BnMode,
+}
+
+fn default_bn() -> BnMode {
+    BnMode::Eval
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
-        EvalOptions { split: "test".into(), method: Method::Icp, seed: 77, limit: None }
+        EvalOptions {
+            split: "test".into(),
+            method: Method::Icp,
+            seed: 77,
+            limit: None,
+            checkpoint: None,
+            variant: None,
+            k_v2g: None,
+            bn: BnMode::Eval,
+        }
     }
 }
 
@@ -79,10 +107,47 @@ pub struct EvalRow {
     pub fitting_ms: f64,
 }
 
+/// How a pair is registered: a classical baseline, or the network + ratio-test
+/// correspondences + the reference's test RANSAC (100 subsets of 20).
+enum Registrar {
+    Baseline(Baseline),
+    Learned { net: Extractor, train_set: String },
+}
+
+impl Registrar {
+    fn new(opts: &EvalOptions) -> Result<Registrar> {
+        if let Some(b) = opts.method.baseline() {
+            return Ok(Registrar::Baseline(b));
+        }
+        let saved = match &opts.checkpoint {
+            Some(p) => checkpoint_config(p)?,
+            None => None,
+        };
+        let mut cfg = match &opts.variant {
+            Some(v) => NetConfig::variant(v).ok_or_else(|| {
+                Error::Invalid(format!("unknown variant `{v}` (known: {})", crate::model::config::VARIANTS.join(", ")))
+            })?,
+            None => saved.unwrap_or_default(),
+        };
+        cfg.k_v2g = opts.k_v2g;
+        let net = Extractor::load(opts.checkpoint.as_deref(), &cfg, opts.bn, opts.seed)?;
+        let train_set = match &opts.checkpoint {
+            Some(p) => p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(),
+            None => "untrained".into(),
+        };
+        Ok(Registrar::Learned { net, train_set })
+    }
+
+    fn train_set(&self) -> &str {
+        match self {
+            Registrar::Baseline(_) => "-",
+            Registrar::Learned { train_set, .. } => train_set,
+        }
+    }
+}
+
 pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
-    let Some(baseline) = opts.method.baseline() else {
-        return Err(Error::Invalid(format!("method `{}` is not built yet in this version", opts.method.name())));
-    };
+    let registrar = Registrar::new(opts)?;
     let mut pairs = pairs::read_manifest(work, &opts.split)?;
     if let Some(n) = opts.limit {
         pairs.truncate(n);
@@ -105,35 +170,66 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
         )));
     }
     let progress = crate::progress::bar(pairs.len() as u64, "eval");
-    let rows = pairs
-        .par_iter()
-        .map(|p| {
-            let f0 = store.get(&p.sequence, p.frame0)?;
-            let f1 = store.get(&p.sequence, p.frame1)?;
-            let (src, dst) = (filter_holes(&f0.img_pts[0]), filter_holes(&f1.img_pts[0]));
-            // A per-pair stream: results do not depend on scheduling.
-            let seed = Rng::derive(opts.seed, p.pair_id).next_u64();
-            let t = Instant::now();
-            let pred = baseline.register(&src, &dst, &p.gt, seed);
-            let fitting_ms = t.elapsed().as_secs_f64() * 1e3;
-            let metrics = PairMetrics::new(&f0.img_pts[0], &f1.img_pts[0], &pred, &p.gt);
-            progress.inc(1);
-            Ok(EvalRow {
-                pair: p.clone(),
-                method: opts.method.name().into(),
-                train_set: "-".into(),
-                pred,
-                metrics,
-                n_corr: None,
-                features_ms: 0.0,
-                correspondences_ms: 0.0,
-                fitting_ms,
-            })
+    let one = |p: &PairRecord| -> Result<EvalRow> {
+        let f0 = store.get(&p.sequence, p.frame0)?;
+        let f1 = store.get(&p.sequence, p.frame1)?;
+        // A per-pair stream: results do not depend on scheduling.
+        let seed = Rng::derive(opts.seed, p.pair_id).next_u64();
+        let (mut features_ms, mut correspondences_ms, mut n_corr) = (0.0, 0.0, None);
+        let t_fit;
+        let pred;
+        match &registrar {
+            Registrar::Baseline(b) => {
+                let (src, dst) = (filter_holes(&f0.img_pts[0]), filter_holes(&f1.img_pts[0]));
+                t_fit = Instant::now();
+                pred = b.register(&src, &dst, &p.gt, seed);
+            }
+            Registrar::Learned { net, .. } => {
+                let t = Instant::now();
+                let (d0, d1) = net.features(&f0, &f1)?;
+                features_ms = t.elapsed().as_secs_f64() * 1e3;
+                let t = Instant::now();
+                let valid = |f: &crate::prep::frame::PreparedFrame| {
+                    f.img_pts[0].iter().map(|q| q[2] != 0.0).collect::<Vec<_>>()
+                };
+                let m =
+                    correspondences(&d0, &d1, crate::model::net::FEAT_DIM, &valid(&f0), &valid(&f1), MATCHES_PER_SIDE);
+                correspondences_ms = t.elapsed().as_secs_f64() * 1e3;
+                t_fit = Instant::now();
+                let pick = |f: &crate::prep::frame::PreparedFrame, idx: &[u32]| -> Vec<[f64; 3]> {
+                    idx.iter().map(|&i| f.img_pts[0][i as usize].map(|x| x as f64)).collect()
+                };
+                let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
+                let cfg = RansacConfig { seed, ..RansacConfig::test() };
+                pred = ransac(&pick(&f0, &m.idx0), &pick(&f1, &m.idx1), &w, &cfg).rt;
+                n_corr = Some(m.weight.len() as i64);
+            }
+        }
+        let fitting_ms = t_fit.elapsed().as_secs_f64() * 1e3;
+        progress.inc(1);
+        Ok(EvalRow {
+            pair: p.clone(),
+            method: opts.method.name().into(),
+            train_set: registrar.train_set().into(),
+            metrics: PairMetrics::new(&f0.img_pts[0], &f1.img_pts[0], &pred, &p.gt),
+            pred,
+            n_corr,
+            features_ms,
+            correspondences_ms,
+            fitting_ms,
         })
-        .collect::<Result<Vec<_>>>();
+    };
+    // The network parallelises inside a pair; the baselines across pairs.
+    let rows = match &registrar {
+        Registrar::Baseline(_) => pairs.par_iter().map(one).collect::<Result<Vec<_>>>(),
+        Registrar::Learned { .. } => pairs.iter().map(one).collect::<Result<Vec<_>>>(),
+    };
     progress.finish_and_clear();
     rows
 }
+
+/// Top-k matches per direction (the reference's num_correspodances).
+const MATCHES_PER_SIDE: usize = 200;
 
 const R_COLS: [&str; 12] = ["r00", "r01", "r02", "t0", "r10", "r11", "r12", "t1", "r20", "r21", "r22", "t2"];
 

@@ -57,6 +57,59 @@ pub fn run_case(weights: &Path, io: &TensorFile, io_path: &Path, bn: BnMode) -> 
     Ok(ctx.recorded())
 }
 
+/// Correspondences and the alignment on our descriptors, replaying the recorded subsets:
+/// the matched pairs, `corr.weight` and `align.Rt` / `align.corr_loss`, added to the record.
+fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path) -> Result<()> {
+    use crate::register::correspondences::correspondences;
+    use crate::register::procrustes::weighted_procrustes;
+    use crate::register::ransac::{corr_loss, mean_weighted_residual, ransac_with_subsets};
+    let f = rec.get("final.pcs_F").ok_or_else(|| Error::format(io_path, "the network recorded no features"))?;
+    let err = to_err(io_path);
+    let view = |v: usize| -> Result<Vec<f32>> { f.get(v).and_then(|t| t.flatten_all()?.to_vec1()).map_err(&err) };
+    let pts = |v: usize| io.points(&format!("batch.points_img_{v}"));
+    let (p0, p1) = (pts(0)?, pts(1)?);
+    let valid = |p: &[[f32; 3]]| p.iter().map(|q| q[2] != 0.0).collect::<Vec<_>>();
+    let m = correspondences(&view(0)?, &view(1)?, super::net::FEAT_DIM, &valid(&p0), &valid(&p1), 200);
+    let pick =
+        |p: &[[f32; 3]], idx: &[u32]| -> Vec<[f64; 3]> { idx.iter().map(|&i| p[i as usize].map(f64::from)).collect() };
+    let (p, q) = (pick(&p0, &m.idx0), pick(&p1, &m.idx1));
+    let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
+    let sub = io.i64("align.subsets")?;
+    let width = sub.shape.last().copied().unwrap_or(1);
+    let subsets: Vec<Vec<usize>> = sub.data.chunks(width).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
+    let est = ransac_with_subsets(&p, &q, &w, &subsets, weighted_procrustes, mean_weighted_residual, None);
+    let rt: Vec<f32> = crate::geom::pose_3x4_row_major(&est.rt).iter().map(|&x| x as f32).collect();
+    let dev = candle_core::Device::Cpu;
+    let pairs: Vec<u32> = m.idx0.iter().zip(&m.idx1).map(|(&a, &b)| pair_key(a as u64, b as u64)).collect();
+    rec.insert(MATCHED_PAIRS.into(), Tensor::new(pairs, &dev).map_err(&err)?);
+    rec.insert("corr.weight".into(), Tensor::new(m.weight.clone(), &dev).map_err(&err)?);
+    rec.insert("align.Rt".into(), Tensor::new(rt, &dev).map_err(&err)?);
+    rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(&est.rt, &p, &q, &w) as f32], &dev).map_err(&err)?);
+    Ok(())
+}
+
+/// Not a recorded tensor: the (idx_0, idx_1) pairs, compared as a set (the top-k order of
+/// near-equal weights is rounding).
+const MATCHED_PAIRS: &str = "corr.pairs";
+
+/// One key per pixel pair (views of up to 65536 pixels).
+fn pair_key(a: u64, b: u64) -> u32 {
+    (a << 16 | b) as u32
+}
+
+/// Fraction of the recorded (idx_0, idx_1) matches that we did not find.
+fn missing_pairs(name: &str, got: &Tensor, io: &TensorFile, prefix: &str) -> Result<Option<Diff>> {
+    let (a, b) = (io.i64(&format!("{prefix}corr.idx_0"))?, io.i64(&format!("{prefix}corr.idx_1"))?);
+    let ours: std::collections::BTreeSet<u32> = match got.to_vec1::<u32>() {
+        Ok(v) => v.into_iter().collect(),
+        Err(_) => return Ok(None),
+    };
+    let want: Vec<u32> = a.data.iter().zip(&b.data).map(|(&i, &j)| pair_key(i as u64, j as u64)).collect();
+    let missing = want.iter().filter(|k| !ours.contains(k)).count();
+    let rel = missing as f64 / want.len().max(1) as f64;
+    Ok(Some(Diff { name: name.to_string(), shape: a.shape, max_abs: missing as f64, rel }))
+}
+
 /// Our tensor for a recorded name: the same name, or for per-view names (`..._0`, `..._1`)
 /// that view's slot of the stacked tensor.
 fn ours(rec: &BTreeMap<String, Tensor>, name: &str) -> Option<Tensor> {
@@ -68,7 +121,7 @@ fn ours(rec: &BTreeMap<String, Tensor>, name: &str) -> Option<Tensor> {
     rec.get(base)?.narrow(0, v, 1).ok()
 }
 
-fn compare(name: &str, got: &Tensor, want: &crate::io::tensors::Tensor<f32>) -> Option<Diff> {
+fn compare(name: &str, got: &Tensor, want: &crate::io::tensors::Tensor<f64>) -> Option<Diff> {
     let g: Vec<f32> = got.flatten_all().ok()?.to_dtype(DType::F32).ok()?.to_vec1().ok()?;
     if g.len() != want.data.len() {
         return Some(Diff {
@@ -78,8 +131,8 @@ fn compare(name: &str, got: &Tensor, want: &crate::io::tensors::Tensor<f32>) -> 
             rel: f64::INFINITY,
         });
     }
-    let scale = want.data.iter().fold(0f64, |m, &x| m.max((x as f64).abs())).max(1e-30);
-    let max_abs = g.iter().zip(&want.data).fold(0f64, |m, (&a, &b)| m.max(((a - b) as f64).abs()));
+    let scale = want.data.iter().fold(0f64, |m, &x| m.max(x.abs())).max(1e-30);
+    let max_abs = g.iter().zip(&want.data).fold(0f64, |m, (&a, &b)| m.max((a as f64 - b).abs()));
     let max_abs = if g.iter().any(|x| !x.is_finite()) { f64::INFINITY } else { max_abs };
     Some(Diff { name: name.to_string(), shape: want.shape.clone(), max_abs, rel: max_abs / scale })
 }
@@ -100,8 +153,11 @@ pub fn check_case(dir: &Path, case: &str) -> Result<Vec<Diff>> {
             files.push(p);
         }
     }
-    let eval = run_case(&weights, &io, &io_path, BnMode::Eval)?;
-    let batch_bn = run_case(&weights, &io, &io_path, BnMode::Batch)?;
+    let mut eval = run_case(&weights, &io, &io_path, BnMode::Eval)?;
+    let mut batch_bn = run_case(&weights, &io, &io_path, BnMode::Batch)?;
+    for rec in [&mut eval, &mut batch_bn] {
+        register(rec, &io, &io_path)?;
+    }
     let mut out = Vec::new();
     for p in &files {
         let f = TensorFile::open(p)?;
@@ -110,12 +166,63 @@ pub fn check_case(dir: &Path, case: &str) -> Result<Vec<Diff>> {
                 Some(rest) => (&batch_bn, rest),
                 None => (&eval, name.as_str()),
             };
+            if key == "corr.idx_0" {
+                let prefix = &name[..name.len() - key.len()];
+                let pairs = format!("{prefix}{MATCHED_PAIRS}");
+                if let Some(d) = rec.get(MATCHED_PAIRS).map(|t| missing_pairs(&pairs, t, &f, prefix)).transpose()? {
+                    out.extend(d);
+                }
+                continue;
+            }
+            if key == "corr.idx_1" {
+                continue;
+            }
             if let Some(got) = ours(rec, key) {
-                if let Some(d) = compare(&name, &got, &f.f32(&name)?) {
+                if let Some(d) = compare(&name, &got, &f.f64(&name)?) {
                     out.push(d);
                 }
             }
         }
     }
     Ok(out)
+}
+
+/// Every forward case of `dir`: a printable report (a line per tensor) and the number of
+/// tensors over `tol`. Overlays without inputs (train48_io) are listed as skipped.
+pub fn check_dir(dir: &Path, tol: f64) -> Result<(String, usize)> {
+    use std::fmt::Write;
+    if !weights_path(dir).exists() {
+        return Err(Error::Invalid(format!("{}: no pointmbf_weights.safetensors", dir.display())));
+    }
+    let mut out = String::new();
+    let mut bad = 0;
+    let mut checked = 0;
+    for case in cases(dir)? {
+        let io = TensorFile::open(&dir.join(format!("{case}_io.safetensors")))?;
+        if !io.contains("input.rgb_0") {
+            writeln!(out, "{case}: skipped (no inputs: an overlay of another case)").unwrap();
+            continue;
+        }
+        let diffs = check_case(dir, &case)?;
+        writeln!(out, "{case}: {} tensors", diffs.len()).unwrap();
+        for d in &diffs {
+            let ok = d.rel <= tol;
+            bad += usize::from(!ok);
+            let verdict = if ok { "ok" } else { "OVER" };
+            writeln!(
+                out,
+                "  {:<32} {:<18} max abs {:.3e}  rel {:.3e}  {verdict}",
+                d.name,
+                format!("{:?}", d.shape),
+                d.max_abs,
+                d.rel
+            )
+            .unwrap();
+        }
+        checked += 1;
+    }
+    if checked == 0 {
+        return Err(Error::Invalid(format!("{}: no forward case (<case>_io.safetensors with inputs)", dir.display())));
+    }
+    Ok((out, bad))
 }

@@ -5,6 +5,7 @@ pub mod batch;
 pub mod config;
 pub mod fusion;
 pub mod golden;
+pub mod infer;
 pub mod kpconv;
 pub mod net;
 pub mod ops;
