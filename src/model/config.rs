@@ -83,6 +83,11 @@ impl NetConfig {
         })
     }
 
+    /// The descriptor reads the geometric branch's output.
+    pub fn point_descriptor(&self) -> bool {
+        self.geometric && (self.final_concat || !self.visual)
+    }
+
     /// Fusion runs at stage `s` in the directions asked for (both branches present).
     pub fn fuses(&self, s: usize) -> bool {
         self.visual && self.geometric && self.fuse[s] && (self.g2v || self.v2g)

@@ -33,7 +33,8 @@ struct Geometric {
     ds0: [Resnetb; 3],
     ds1: [Resnetb; 3],
     up0: Unary,
-    up1: Linear,
+    /// The last decoder block, absent when the descriptor does not read the points.
+    up1: Option<Linear>,
 }
 
 pub struct PointMbf {
@@ -79,7 +80,10 @@ impl PointMbf {
                         Resnetb::new(512, 512, r[2], false, &d1.pp(2))?,
                     ],
                     up0: Unary::new(768, 256, true, &vb.pp("pcd_up_0.1"))?,
-                    up1: Linear::new(384, FEAT_DIM, false, &vb.pp("pcd_up_1.1.mlp"))?,
+                    up1: match cfg.point_descriptor() {
+                        true => Some(Linear::new(384, FEAT_DIM, false, &vb.pp("pcd_up_1.1.mlp"))?),
+                        false => None,
+                    },
                 })
             }
             false => None,
@@ -92,7 +96,8 @@ impl PointMbf {
                 if cfg.g2v {
                     g2v[s] = Some(G2v::new(ci, cp, &vb.pp(format!("fuse_p2i_{name}")))?);
                 }
-                if cfg.v2g {
+                // After u0 the points feed only the descriptor.
+                if cfg.v2g && (s < 3 || cfg.point_descriptor()) {
                     v2g[s] = Some(V2g::new(ci, cp, &vb.pp(format!("fuse_i2p_{name}")))?);
                 }
             }
@@ -197,9 +202,9 @@ impl PointMbf {
             }
             _ => None,
         };
-        let pix = match (&self.geometric, fp.as_ref(), skip_p0.as_ref()) {
-            (Some(g), Some(x), Some(skip)) => {
-                let y = g.up1.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[0])?, skip], 1)?)?;
+        let pix = match (self.geometric.as_ref().and_then(|g| g.up1.as_ref()), fp.as_ref(), skip_p0.as_ref()) {
+            (Some(up1), Some(x), Some(skip)) => {
+                let y = up1.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[0])?, skip], 1)?)?;
                 ctx.record("up1.pcd.dec3", &y);
                 Some(gather_rows(&y, &lv[0].p2i)?)
             }
@@ -236,5 +241,101 @@ impl PointMbf {
             *fp = Some(y);
         }
         self.fuse(s, b, fp, fi, ctx)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::model::batch::NetBatch;
+    use crate::model::config::VARIANTS;
+    use crate::model::params::Params;
+    use crate::model::{BnMode, Ctx};
+    use crate::prep::frame::{PrepConfig, PreparedFrame};
+    use crate::synth::{prepared_frames, SynthConfig, SynthLayout};
+    use candle_core::DType;
+
+    /// Two views 20 frames apart of a synthetic room at 32x32.
+    pub fn tiny_pair() -> Vec<PreparedFrame> {
+        let cfg = SynthConfig {
+            layout: SynthLayout::ThreeDMatch,
+            depth_size: (64, 48),
+            frames: 21,
+            ..SynthConfig::default()
+        };
+        let prep = PrepConfig { size: 32, ..PrepConfig::for_dataset(crate::ingest::Dataset::ThreeDMatch) };
+        prepared_frames(&cfg, 0, &[0, 20], &prep)
+    }
+
+    fn run(cfg: &NetConfig, frames: &[PreparedFrame], seed: u64) -> (Tensor, std::sync::Arc<Params>) {
+        let params = Params::seeded(seed);
+        let net = PointMbf::new(cfg, &params.var_builder(DType::F32)).unwrap();
+        let b = NetBatch::from_frames(&frames.iter().collect::<Vec<_>>()).unwrap();
+        (net.forward(&b, &Ctx::training()).unwrap(), params)
+    }
+
+    #[test]
+    fn every_variant_runs_forward_and_backward_and_uses_exactly_its_modules() {
+        let frames = tiny_pair();
+        let (full, _) = run(&NetConfig::default(), &frames, 5);
+        for name in VARIANTS {
+            let cfg = NetConfig::variant(name).unwrap();
+            let (f, params) = run(&cfg, &frames, 5);
+            assert_eq!(f.dims(), &[2, 32 * 32, FEAT_DIM], "{name}");
+            let v: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(v.iter().all(|x| x.is_finite()) && v.iter().any(|&x| x != 0.0), "{name}: bad features");
+            let grads = f.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let vars = params.vars();
+            let trainable = vars.iter().filter(|(n, _)| !n.ends_with("kernel_points") && !n.contains("running_"));
+            for (n, var) in trainable {
+                let g = grads.get(var).unwrap_or_else(|| panic!("{name}: {n} has no gradient"));
+                let g = g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(g.is_finite(), "{name}: {n} gradient {g}");
+            }
+            let has = |p: &str| vars.keys().any(|k| k.starts_with(p));
+            assert_eq!(has("cnn_"), cfg.visual, "{name}");
+            assert_eq!(has("pcd_"), cfg.geometric, "{name}");
+            assert_eq!(has("fuse_p2i"), (0..4).any(|s| cfg.fuses(s)) && cfg.g2v, "{name}");
+            assert_eq!(has("fuse_i2p"), (0..4).any(|s| cfg.fuses(s)) && cfg.v2g, "{name}");
+            assert_eq!(has("fuse_p2i_up_0"), cfg.fuses(3) && cfg.g2v, "{name}");
+            assert_eq!(has("fuse_i2p_ds_0"), cfg.fuses(0) && cfg.v2g, "{name}");
+            assert_eq!(has("fuse_i2p_up_0"), cfg.fuses(3) && cfg.v2g && cfg.point_descriptor(), "{name}");
+            assert_eq!(has("pcd_up_1"), cfg.point_descriptor(), "{name}");
+            assert_eq!(has("map."), cfg.final_concat && cfg.visual && cfg.geometric, "{name}");
+            if name != "full" {
+                let d = (&f - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(d > 1e-4, "{name} computes the same features as the full model");
+            }
+        }
+        assert!(NetConfig::variant("nonsense").is_none());
+    }
+
+    #[test]
+    fn v2g_neighbourhood_size_changes_the_features_and_the_full_width_is_the_default() {
+        let frames = tiny_pair();
+        let (all, _) = run(&NetConfig::default(), &frames, 9);
+        let (k32, _) = run(&NetConfig { k_v2g: Some(32), ..NetConfig::default() }, &frames, 9);
+        let (k1, _) = run(&NetConfig { k_v2g: Some(1), ..NetConfig::default() }, &frames, 9);
+        let diff =
+            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(diff(&all, &k32), 0.0);
+        assert!(diff(&all, &k1) > 1e-4);
+    }
+
+    #[test]
+    fn seeded_init_is_reproducible_and_depends_on_the_seed() {
+        let frames = tiny_pair();
+        let params = Params::seeded(3);
+        let net = PointMbf::new(&NetConfig::default(), &params.var_builder(DType::F32)).unwrap();
+        let b = NetBatch::from_frames(&frames.iter().collect::<Vec<_>>()).unwrap();
+        let a = net.forward(&b, &Ctx::inference(BnMode::Eval)).unwrap();
+        let again = PointMbf::new(&NetConfig::default(), &Params::seeded(3).var_builder(DType::F32)).unwrap();
+        let b2 = again.forward(&b, &Ctx::inference(BnMode::Eval)).unwrap();
+        let (va, vb): (Vec<f32>, Vec<f32>) =
+            (a.flatten_all().unwrap().to_vec1().unwrap(), b2.flatten_all().unwrap().to_vec1().unwrap());
+        assert_eq!(va, vb, "same seed, same features");
+        let other = PointMbf::new(&NetConfig::default(), &Params::seeded(4).var_builder(DType::F32)).unwrap();
+        let c = other.forward(&b, &Ctx::inference(BnMode::Eval)).unwrap();
+        assert_ne!(va, c.flatten_all().unwrap().to_vec1::<f32>().unwrap());
     }
 }

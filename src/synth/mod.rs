@@ -218,6 +218,45 @@ impl SceneJob {
     }
 }
 
+/// Frames of scene `index` prepared in memory (3DMatch layout, no files), for tests and
+/// benchmarks of the network and the trainer: what `prepare` would shard for them.
+pub fn prepared_frames(
+    cfg: &SynthConfig,
+    index: usize,
+    frames: &[usize],
+    prep: &crate::prep::frame::PrepConfig,
+) -> Vec<crate::prep::frame::PreparedFrame> {
+    use crate::ingest::{load::LoadedFrame, Dataset, FrameRecord, FrameSource};
+    let job = SceneJob::new(cfg, index);
+    let d = job.rig.depth;
+    frames
+        .iter()
+        .map(|&i| {
+            let f = job.frame(i);
+            let rec = FrameRecord {
+                dataset: Dataset::ThreeDMatch,
+                scene: scene_name(index),
+                sequence: format!("{}_seq-01", scene_name(index)),
+                frame_id: i as i64,
+                source: FrameSource::Files { color: PathBuf::new(), depth: PathBuf::new(), pose: PathBuf::new() },
+                color_k: d.k,
+                depth_k: d.k,
+                color_size: (d.width as u32, d.height as u32),
+                depth_size: (d.width as u32, d.height as u32),
+                depth_scale: 1000.0,
+                pose: job.poses[i],
+            };
+            let rgb = image::RgbImage::from_raw(d.width as u32, d.height as u32, f.rgb).expect("rig-sized rgb");
+            let depth = crate::image::DepthMap {
+                width: d.width,
+                height: d.height,
+                data: f.depth_mm.iter().map(|&v| v as f32 / 1000.0).collect(),
+            };
+            crate::prep::frame::prepare_frame(&rec, &LoadedFrame { rgb, depth }, prep)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
