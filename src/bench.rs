@@ -14,6 +14,8 @@ pub enum Which {
     Prepare,
     /// Correspondences for 16384 x 16384 32-d descriptors, both directions, top-200 each.
     Corr,
+    /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
+    Features,
 }
 
 pub fn run(which: Which, frames: usize) -> Result<String> {
@@ -25,6 +27,7 @@ pub fn run(which: Which, frames: usize) -> Result<String> {
             rayon::current_num_threads(),
             crate::register::correspondences::bench_correspondences(16384)
         )),
+        Which::Features => crate::model::infer::bench_features(frames.clamp(1, 20)),
     }
 }
 

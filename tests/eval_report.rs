@@ -65,8 +65,27 @@ fn gt_is_exact_identity_is_the_true_motion_and_baselines_report() {
         write_rows(&p, &rows).unwrap();
         files.push(p);
     }
+    // The network (untrained: seeded weights) through correspondences and RANSAC, full and a variant.
+    for variant in ["full", "visual"] {
+        let opts = EvalOptions { method: Method::Pointmbf, variant: Some(variant.into()), ..EvalOptions::default() };
+        let rows = evaluate(&work, &opts).unwrap();
+        assert_eq!(rows.len(), gt.len());
+        for r in &rows {
+            assert_eq!(r.n_corr, Some(400), "{variant}");
+            assert!(r.features_ms > 0.0 && r.metrics.rot_err_deg.is_finite() && r.train_set == "untrained");
+        }
+        let again = evaluate(&work, &opts).unwrap();
+        assert_eq!(rows.iter().map(|r| r.pred).collect::<Vec<_>>(), again.iter().map(|r| r.pred).collect::<Vec<_>>());
+        if variant == "full" {
+            let p = tmp.path().join("pointmbf.parquet");
+            write_rows(&p, &rows).unwrap();
+            files.push(p);
+        }
+    }
+    let bad = EvalOptions { method: Method::Pointmbf, variant: Some("bogus".into()), ..EvalOptions::default() };
+    assert!(evaluate(&work, &bad).unwrap_err().to_string().contains("unknown variant `bogus`"));
     let csv = report(&files);
-    for m in ["icp,", "icp-plane,", "fpfh,", "Ours,ScanNet,paper"] {
+    for m in ["icp,", "icp-plane,", "fpfh,", "pointmbf,", "Ours,ScanNet,paper"] {
         assert!(csv.lines().any(|l| l.starts_with(m)), "no `{m}` row in\n{csv}");
     }
 }

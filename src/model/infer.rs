@@ -57,3 +57,58 @@ impl Extractor {
         Ok((a, b))
     }
 }
+
+/// Multiply-adds x 2 of the visual branch's 2-D convolutions for one view at `size`, with
+/// or without the fusion modules' 1x1 convolutions.
+pub fn conv_flops(size: usize, with_fusion: bool) -> f64 {
+    let px = |l: u32| ((size >> l) * (size >> l)) as f64;
+    let conv = |co: usize, ci: usize, k: usize, l: u32| 2.0 * (co * ci * k * k) as f64 * px(l);
+    let layer = |ci: usize, co: usize, l: u32| {
+        let down = if ci != co { conv(co, ci, 1, l) } else { 0.0 };
+        conv(co, ci, 3, l) + 3.0 * conv(co, co, 3, l) + down
+    };
+    let fusion = conv(64, 128, 1, 0) + conv(128, 256, 1, 1) + conv(256, 512, 1, 2) + conv(128, 256, 1, 1);
+    conv(64, 3, 3, 0)
+        + layer(64, 64, 0)
+        + layer(64, 128, 1)
+        + layer(128, 256, 2)
+        + conv(128, 384, 3, 1)
+        + conv(64, 192, 3, 0)
+        + conv(32, 64, 1, 0)
+        + if with_fusion { fusion } else { 0.0 }
+}
+
+/// `bench features`: descriptor extraction for one synthetic pair of 128x128 views (eval
+/// mode), the full model and each branch alone; medians of `runs`.
+pub fn bench_features(runs: usize) -> Result<String> {
+    use crate::prep::frame::PrepConfig;
+    use crate::synth::{prepared_frames, SynthConfig, SynthLayout};
+    use std::fmt::Write;
+    let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, frames: 21, ..SynthConfig::default() };
+    let frames = prepared_frames(&cfg, 0, &[0, 20], &PrepConfig::for_dataset(crate::ingest::Dataset::ThreeDMatch));
+    let n: Vec<usize> = frames[0].pts.iter().map(|p| p.len()).collect();
+    let mut out = format!(
+        "bench features: one pair, 128x128, level sizes {n:?} per view, {} threads, median of {runs}\n",
+        rayon::current_num_threads()
+    );
+    for variant in ["full", "visual", "geometric"] {
+        let cfg = NetConfig::variant(variant).expect("known variant");
+        let net = Extractor::load(None, &cfg, BnMode::Eval, 1)?;
+        net.features(&frames[0], &frames[1])?;
+        let mut t: Vec<f64> = (0..runs.max(1))
+            .map(|_| {
+                let s = std::time::Instant::now();
+                net.features(&frames[0], &frames[1]).map(|_| s.elapsed().as_secs_f64())
+            })
+            .collect::<Result<_>>()?;
+        t.sort_by(f64::total_cmp);
+        let med = t[t.len() / 2];
+        write!(out, "  {variant:<10} {:8.1} ms", med * 1e3).unwrap();
+        if variant == "visual" {
+            let flops = 2.0 * conv_flops(128, false);
+            write!(out, "   ({:.1} GFLOP of convolutions: {:.1} GFLOP/s)", flops / 1e9, flops / med / 1e9).unwrap();
+        }
+        out.push('\n');
+    }
+    Ok(out)
+}
