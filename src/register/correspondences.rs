@@ -12,6 +12,19 @@ use std::time::Instant;
 /// Returns the top `k` view0->view1 matches by weight, then the top `k` view1->view0 ones.
 /// Panics when a view has fewer than `k` or 2 pixels, or the buffers disagree in size.
 pub fn correspondences(f0: &[f32], f1: &[f32], dim: usize, valid0: &[bool], valid1: &[bool], k: usize) -> Matches {
+    correspondences_with_knn(f0, f1, dim, valid0, valid1, k).0
+}
+
+/// [`correspondences`] with the kNN it selected from (view 0's queries, then view 1's), whose
+/// second neighbours the differentiable weights (`register::diff`) need.
+pub fn correspondences_with_knn(
+    f0: &[f32],
+    f1: &[f32],
+    dim: usize,
+    valid0: &[bool],
+    valid1: &[bool],
+    k: usize,
+) -> (Matches, Knn2, Knn2) {
     assert!(valid0.len() * dim == f0.len() && valid1.len() * dim == f1.len(), "validity masks do not match the views");
     let (fwd, bwd) = knn2_both(f0, f1, dim);
     let (w01, w10) = (ratio_weights(&fwd, valid0, valid1), ratio_weights(&bwd, valid1, valid0));
@@ -26,7 +39,7 @@ pub fn correspondences(f0: &[f32], f1: &[f32], dim: usize, valid0: &[bool], vali
         m.idx1.push(j);
         m.weight.push(w10[j as usize]);
     }
-    m
+    (m, fwd, bwd)
 }
 
 /// The reference's ratio weight per query, in its f32 operation order:

@@ -2,6 +2,7 @@
 //! ratio-test correspondences, then randomised weighted Procrustes.
 
 pub mod correspondences;
+pub mod diff;
 pub mod knn;
 pub mod procrustes;
 pub mod ransac;

@@ -26,20 +26,29 @@ pub fn weighted_procrustes(p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64]) -> Pose {
     }
 }
 
-/// R from the cross-covariance, with the reflection fix. nalgebra's fixed-size 3x3 SVD goes
+/// R from the cross-covariance, with the reflection fix.
+fn rotation(h: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    signed_svd(h).map(|(u, _, v)| v * u.transpose())
+}
+
+/// H = U S Vᵀ with the reflection fix folded in: when V Uᵀ has det < 0, V's last column and the
+/// last singular value are negated (H = U S Vᵀ still holds), so that R = V Uᵀ either way; the
+/// signed S is what the rotation's derivative needs. nalgebra's fixed-size 3x3 SVD goes
 /// through an eigendecomposition of HᵀH (it squares the condition number), so this uses the
 /// general bidiagonal SVD, which also sorts the singular values descending like torch.svd.
-fn rotation(h: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+pub(crate) fn signed_svd(h: &Matrix3<f64>) -> Option<(Matrix3<f64>, Vector3<f64>, Matrix3<f64>)> {
     if !h.iter().all(|v| v.is_finite()) {
         return None;
     }
     let svd = DMatrix::from_column_slice(3, 3, h.as_slice()).try_svd(true, true, f64::EPSILON, 10_000)?;
     let u = Matrix3::from_column_slice(svd.u?.as_slice());
     let mut v = Matrix3::from_column_slice(svd.v_t?.transpose().as_slice());
+    let mut s = Vector3::from_column_slice(svd.singular_values.as_slice());
     if (v * u.transpose()).determinant() < 0.0 {
         v.column_mut(2).neg_mut();
+        s.z = -s.z;
     }
-    Some(v * u.transpose())
+    Some((u, s, v))
 }
 
 #[cfg(test)]

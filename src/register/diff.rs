@@ -1,0 +1,494 @@
+//! The differentiable part of registration, for training (reference spec 4-5, GOLDEN.md
+//! "Gradient flow"): the loss reaches the network only through the ratio-test weights of the
+//! matches, which act through the weighted Procrustes of the winning subset and directly
+//! through corr_loss. Which pixels match and which subset wins are discrete choices, made by
+//! the exact search in `correspondences` and `ransac` and held fixed here.
+
+use super::correspondences::correspondences_with_knn;
+use super::knn::Knn2;
+use super::procrustes::{signed_svd, weighted_procrustes};
+use super::ransac::{mean_weighted_residual, ransac_with_subsets};
+use super::Matches;
+use crate::model::ops::{fwd1, Kernel1, Real};
+use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, WithDType};
+use nalgebra::Matrix3;
+
+/// The fixed structure of 2k matches (the first k with view-0 queries, then k with view-1
+/// queries, as in [`Matches`]): per match, the query pixel, its two nearest neighbours in the
+/// other view and whether query and nearest neighbour both have depth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MatchPlan {
+    /// 0 or 1: the view of the query pixel.
+    pub query_view: Vec<u8>,
+    pub query: Vec<u32>,
+    pub nn1: Vec<u32>,
+    pub nn2: Vec<u32>,
+    pub valid: Vec<bool>,
+}
+
+impl MatchPlan {
+    /// The exact, non-differentiable search (`correspondences`) on raw row-major N x `dim`
+    /// descriptors, returning its matches and their plan.
+    pub fn search(
+        f0: &[f32],
+        f1: &[f32],
+        dim: usize,
+        valid0: &[bool],
+        valid1: &[bool],
+        k: usize,
+    ) -> Result<(Matches, MatchPlan)> {
+        let (n0, n1) = (valid0.len(), valid1.len());
+        if dim == 0 || n0 * dim != f0.len() || n1 * dim != f1.len() || n0.min(n1) < 2 || k > n0.min(n1) {
+            bail!("match plan: {} / {} values for {n0} / {n1} pixels of {dim} dims, top {k}", f0.len(), f1.len());
+        }
+        let (m, fwd, bwd) = correspondences_with_knn(f0, f1, dim, valid0, valid1, k);
+        let plan = MatchPlan::from_knn(&m, &fwd, &bwd, valid0, valid1)?;
+        Ok((m, plan))
+    }
+
+    /// The plan of matches `m` selected from the kNN `fwd` (view-0 queries) and `bwd`.
+    pub fn from_knn(m: &Matches, fwd: &Knn2, bwd: &Knn2, valid0: &[bool], valid1: &[bool]) -> Result<MatchPlan> {
+        let n = m.idx0.len();
+        if n % 2 != 0 || m.idx1.len() != n {
+            bail!("match plan: {} / {} matches are not k forward + k backward", n, m.idx1.len());
+        }
+        let mut plan = MatchPlan { query_view: vec![], query: vec![], nn1: vec![], nn2: vec![], valid: vec![] };
+        for s in 0..n {
+            let (view, query, nn, knn, vq, vt) = if s < n / 2 {
+                (0, m.idx0[s], m.idx1[s], fwd, valid0, valid1)
+            } else {
+                (1, m.idx1[s], m.idx0[s], bwd, valid1, valid0)
+            };
+            let q = query as usize;
+            match (knn.idx.get(q), vq.get(q), vt.get(nn as usize)) {
+                (Some(&[a, b]), Some(&vq), Some(&vt)) if a == nn => {
+                    plan.query_view.push(view);
+                    plan.query.push(query);
+                    plan.nn1.push(a);
+                    plan.nn2.push(b);
+                    plan.valid.push(vq && vt);
+                }
+                _ => bail!("match plan: match {s} (query {query} of view {view}) disagrees with the kNN or masks"),
+            }
+        }
+        Ok(plan)
+    }
+
+    pub fn len(&self) -> usize {
+        self.query.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.query.is_empty()
+    }
+}
+
+/// The ratio-test weights [2k] of the plan's matches from raw features `f0`, `f1` ([N, D]),
+/// differentiable w.r.t. both, by the reference's formula: rows divided by max(‖f‖, 1e-9),
+/// d = ‖query − nn‖², cos = 1 − d/2, w = (1 − max(1 − cos₁, 1e-9) / max(1 − cos₂, 1e-9)) · valid.
+/// The sums run in candle's order, so the values agree with the exact search's `Matches::weight`
+/// to a few f32 ulps, not bitwise.
+pub fn ratio_weights_t(f0: &Tensor, f1: &Tensor, m: &MatchPlan) -> Result<Tensor> {
+    let (n0, n1) = (f0.dim(0)?, f1.dim(0)?);
+    let dev = f0.device();
+    let lens = [m.query_view.len(), m.nn1.len(), m.nn2.len(), m.valid.len()];
+    if lens.iter().any(|&l| l != m.len()) {
+        bail!("ratio weights: match plan fields of lengths {} and {lens:?}", m.len());
+    }
+    // Rows of cat(f0, f1): a query's neighbours lie in the other view.
+    let (mut qi, mut a, mut b) = (vec![], vec![], vec![]);
+    for s in 0..m.len() {
+        let (qoff, noff, nq, nn) = if m.query_view[s] == 0 { (0, n0, n0, n1) } else { (n0, 0, n1, n0) };
+        if m.query[s] as usize >= nq || m.nn1[s] as usize >= nn || m.nn2[s] as usize >= nn {
+            bail!("ratio weights: match {s} indexes beyond its views ({n0} / {n1} rows)");
+        }
+        qi.push((qoff + m.query[s] as usize) as u32);
+        a.push((noff + m.nn1[s] as usize) as u32);
+        b.push((noff + m.nn2[s] as usize) as u32);
+    }
+    let all = Tensor::cat(&[f0, f1], 0)?;
+    // Normalising only the gathered rows is the same per-row map. max(‖f‖, 1e-9) is taken as
+    // sqrt(max(‖f‖², 1e-18)) so that a zero row gets gradient 0 (as torch's clamp) instead of 0/0.
+    let unit = |ids: Vec<u32>| -> Result<Tensor> {
+        let len = ids.len();
+        let f = all.index_select(&Tensor::from_vec(ids, len, dev)?, 0)?;
+        f.broadcast_div(&f.sqr()?.sum_keepdim(1)?.maximum(1e-18)?.sqrt()?)
+    };
+    let q = unit(qi)?;
+    let one_minus_cos = |nn: Tensor| -> Result<Tensor> {
+        let cos = (&q - nn)?.sqr()?.sum(1)?.affine(-0.5, 1.0)?;
+        cos.affine(-1.0, 1.0)?.maximum(1e-9)
+    };
+    let (c1, c2) = (one_minus_cos(unit(a)?)?, one_minus_cos(unit(b)?)?);
+    let valid: Vec<f32> = m.valid.iter().map(|&v| v as u8 as f32).collect();
+    let valid = Tensor::from_vec(valid, m.len(), dev)?.to_dtype(f0.dtype())?;
+    (c1 / c2)?.affine(-1.0, 1.0)? * valid
+}
+
+/// R = V Uᵀ of a 3x3 cross-covariance H = U S Vᵀ, the reflection fix included ([`signed_svd`]).
+/// A non-finite H gives the identity and no gradient, as `weighted_procrustes` falls back.
+struct PolarRotation;
+
+fn matrix3(x: &[f64]) -> Matrix3<f64> {
+    Matrix3::from_row_slice(x)
+}
+
+impl Kernel1 for PolarRotation {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        if shape.dims() != [3, 3] {
+            bail!("procrustes rotation: expected a [3, 3] cross-covariance, got {:?}", shape.dims());
+        }
+        let h = matrix3(&x.iter().map(|&v| WithDType::to_f64(v)).collect::<Vec<_>>());
+        let r = signed_svd(&h).map_or(Matrix3::identity(), |(u, _, v)| v * u.transpose());
+        Ok((r.transpose().iter().map(|&v| T::from_f64(v)).collect(), shape.clone()))
+    }
+}
+
+/// ∂L/∂H from G = ∂L/∂R. With H = U S Vᵀ (signed S), dR = V K Uᵀ where K is antisymmetric,
+/// K_ij = −(M_ij − M_ji) / (s_i + s_j) and M = Uᵀ dH V; so ∂L/∂H = U B Vᵀ with
+/// B = −E ⊙ (A − Aᵀ), A = Vᵀ G U, E_ij = 1 / (s_i + s_j). This is torch.svd's backward
+/// specialised to R, where its 1/(s_i² − s_j²) terms cancel down to 1/(s_i + s_j): finite for
+/// repeated singular values, and singular only where R itself is not differentiable (rank ≤ 1, or
+/// a reflection with s₂ = −s₃). Those components are dropped there, to keep the gradient finite.
+fn rotation_vjp(h: &Matrix3<f64>, g: &Matrix3<f64>) -> Matrix3<f64> {
+    let Some((u, s, v)) = signed_svd(h) else { return Matrix3::zeros() };
+    let a = v.transpose() * g * u;
+    let tiny = f64::EPSILON * s.abs().max();
+    let b = Matrix3::from_fn(|i, j| {
+        let d = s[i] + s[j];
+        if i == j || d.abs() <= tiny {
+            0.0
+        } else {
+            -(a[(i, j)] - a[(j, i)]) / d
+        }
+    });
+    u * b * v.transpose()
+}
+
+impl CustomOp1 for PolarRotation {
+    fn name(&self) -> &'static str {
+        "procrustes_rotation"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let values = |t: &Tensor| -> Result<Vec<f64>> { t.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1() };
+        let dh = rotation_vjp(&matrix3(&values(arg)?), &matrix3(&values(g)?));
+        let dh = Tensor::from_vec(dh.transpose().as_slice().to_vec(), (3, 3), arg.device())?;
+        Ok(Some(dh.to_dtype(arg.dtype())?))
+    }
+}
+
+/// The reference's `paired_svd`, differentiable w.r.t. `w` [n], `p` and `q` [n, 3]: in f64,
+/// ŵ = w / (Σw + 1e-5), x̄ = Σ ŵ p, ȳ = Σ ŵ q, H = Σ ŵ² (p − x̄)(q − ȳ)ᵀ, R = V Uᵀ with the
+/// reflection fix, t = ȳ − R x̄. Returns [R | t] ([3, 4]) in w's dtype.
+pub fn procrustes_t(p: &Tensor, q: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let n = w.dim(0)?;
+    if p.dims() != [n, 3] || q.dims() != [n, 3] {
+        bail!("procrustes: points {:?} / {:?} for {n} weights", p.dims(), q.dims());
+    }
+    let (p, q, w64) = (p.to_dtype(DType::F64)?, q.to_dtype(DType::F64)?, w.to_dtype(DType::F64)?);
+    let wn = w64.broadcast_div(&(w64.sum_all()? + 1e-5)?)?.unsqueeze(1)?;
+    let (xm, ym) = (p.broadcast_mul(&wn)?.sum_keepdim(0)?, q.broadcast_mul(&wn)?.sum_keepdim(0)?);
+    let xc = p.broadcast_sub(&xm)?.broadcast_mul(&wn)?;
+    let yc = q.broadcast_sub(&ym)?.broadcast_mul(&wn)?;
+    let h = xc.t()?.matmul(&yc)?;
+    let r = h.contiguous()?.apply_op1(PolarRotation)?;
+    let t = (ym.t()? - r.matmul(&xm.t()?)?)?;
+    Tensor::cat(&[&r, &t], 1)?.to_dtype(w.dtype())
+}
+
+/// The reference's correspondence loss Σ (w / Σw)·‖R p + t − q‖ (scalar), differentiable
+/// w.r.t. `rt` [3, 4], `w` [n] and the points [n, 3]; all in one dtype.
+pub fn corr_loss_t(rt: &Tensor, p: &Tensor, q: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let (r, t) = (rt.narrow(1, 0, 3)?, rt.narrow(1, 3, 1)?);
+    let d = (p.matmul(&r.t()?)?.broadcast_add(&t.t()?)? - q)?;
+    // A zero residual gets gradient 0, as torch's norm backward gives, rather than 0/0.
+    let res = d.sqr()?.sum(1)?.maximum(1e-30)?.sqrt()?;
+    (w.broadcast_div(&w.sum_all()?)? * res)?.sum_all()
+}
+
+/// The training-time alignment: its pose and loss carry the gradient, its choice does not.
+#[derive(Clone, Debug)]
+pub struct Alignment {
+    /// [3, 4] in w's dtype: the winning subset's [`procrustes_t`].
+    pub rt: Tensor,
+    /// Which subset won.
+    pub best: usize,
+    /// [`corr_loss_t`] of `rt` over all matches (scalar).
+    pub corr_loss: Tensor,
+}
+
+/// One weighted Procrustes hypothesis per subset (indices into the n matches), the winner picked
+/// by the exact scorer (`ransac`: first strictly smallest mean(w·‖R p + t − q‖)), then its pose
+/// re-fitted differentiably. `p`, `q`: [n, 3] matched xyz; `w`: [n] ratio weights.
+pub fn align_t(p: &Tensor, q: &Tensor, w: &Tensor, subsets: &[Vec<usize>]) -> Result<Alignment> {
+    let n = w.dim(0)?;
+    if p.dims() != [n, 3] || q.dims() != [n, 3] {
+        bail!("alignment: points {:?} / {:?} for {n} weights", p.dims(), q.dims());
+    }
+    if subsets.is_empty() || subsets.iter().flatten().any(|&i| i >= n) {
+        bail!("alignment: {} subsets, or an index beyond the {n} matches", subsets.len());
+    }
+    let points = |x: &Tensor| -> Result<Vec<[f64; 3]>> {
+        Ok(x.to_dtype(DType::F64)?.to_vec2::<f64>()?.iter().map(|r| [r[0], r[1], r[2]]).collect())
+    };
+    let (pv, qv) = (points(p)?, points(q)?);
+    let wv: Vec<f64> = w.to_dtype(DType::F64)?.to_vec1()?;
+    let best =
+        ransac_with_subsets(&pv, &qv, &wv, subsets, weighted_procrustes, mean_weighted_residual, None).best_hypothesis;
+    let idx: Vec<u32> = subsets[best].iter().map(|&i| i as u32).collect();
+    let idx = Tensor::from_vec(idx, subsets[best].len(), w.device())?;
+    let pick = |x: &Tensor| x.index_select(&idx, 0);
+    let rt = procrustes_t(&pick(p)?, &pick(q)?, &pick(w)?)?;
+    let corr_loss = corr_loss_t(&rt, &p.to_dtype(w.dtype())?, &q.to_dtype(w.dtype())?, w)?;
+    Ok(Alignment { rt, best, corr_loss })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::procrustes::tests::{apply, random_pose};
+    use super::*;
+    use crate::io::tensors::TensorFile;
+    use crate::model::ops::gradcheck::{check, uniform};
+    use crate::rng::Rng;
+    use candle_core::{Device, Var};
+    use nalgebra::Vector3;
+
+    fn rows(x: &[[f64; 3]]) -> Tensor {
+        Tensor::from_vec(x.iter().flatten().copied().collect::<Vec<_>>(), (x.len(), 3), &Device::Cpu).unwrap()
+    }
+
+    /// `n` points in a well spread box, their image under a random pose plus 1 cm noise, and
+    /// random weights in [0.2, 1): a well-conditioned H.
+    fn scene(seed: u64, n: usize, mirror: bool) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<f64>) {
+        let mut rng = Rng::new(seed);
+        let gt = random_pose(&mut rng);
+        let p: Vec<[f64; 3]> =
+            (0..n).map(|_| [rng.range(-2.0, 2.0), rng.range(-1.0, 1.0), rng.range(0.5, 4.0)]).collect();
+        let q = p
+            .iter()
+            .map(|x| {
+                let y = apply(&gt, x);
+                let z = if mirror { -y[2] } else { y[2] };
+                [y[0] + 0.01 * rng.normal(), y[1] + 0.01 * rng.normal(), z + 0.01 * rng.normal()]
+            })
+            .collect();
+        (p, q, (0..n).map(|_| rng.range(0.2, 1.0)).collect())
+    }
+
+    /// H as the reference builds it, written out independently of `procrustes_t`.
+    fn cross_covariance(p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64]) -> Matrix3<f64> {
+        let total = w.iter().sum::<f64>() + 1e-5;
+        let mean = |x: &[[f64; 3]]| x.iter().zip(w).map(|(x, w)| Vector3::from(*x) * (w / total)).sum::<Vector3<f64>>();
+        let (xm, ym) = (mean(p), mean(q));
+        let mut h = Matrix3::zeros();
+        for ((x, y), w) in p.iter().zip(q).zip(w) {
+            h += (Vector3::from(*x) - xm) * (Vector3::from(*y) - ym).transpose() * (w / total).powi(2);
+        }
+        h
+    }
+
+    fn as_pose(rt: &Tensor) -> crate::geom::Pose {
+        let v: Vec<Vec<f64>> = rt.to_dtype(DType::F64).unwrap().to_vec2().unwrap();
+        let mut p = crate::geom::Pose::identity();
+        for r in 0..3 {
+            for c in 0..4 {
+                p[(r, c)] = v[r][c];
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn procrustes_matches_the_exact_fit_and_its_gradient_matches_finite_differences() {
+        // The mirrored scene takes the reflection branch (det(V Uᵀ) < 0).
+        for (seed, mirror) in [(1, false), (2, false), (3, true)] {
+            let (p, q, w) = scene(seed, 30, mirror);
+            assert_eq!(signed_svd(&cross_covariance(&p, &q, &w)).unwrap().1.z < 0.0, mirror, "reflection branch");
+            let wt = Tensor::new(w.as_slice(), &Device::Cpu).unwrap();
+            let rt = procrustes_t(&rows(&p), &rows(&q), &wt).unwrap();
+            let err = (as_pose(&rt) - weighted_procrustes(&p, &q, &w)).abs().max();
+            assert!(err < 1e-12, "forward differs from weighted_procrustes by {err}");
+            // The SVD's iterations jitter the result by ~1e-15, which central differences at
+            // h = 1e-6 turn into ~1e-9 of gradient noise: weights of ~0.01 make ∂/∂w large enough
+            // (∝ 1/w) to test to 1e-6, and make the 1e-5 in the normaliser matter.
+            let small = (wt * 0.01).unwrap();
+            check(&[small, rows(&p), rows(&q)], |t| procrustes_t(&t[1], &t[2], &t[0]), 30, 1e-6);
+        }
+    }
+
+    #[test]
+    fn rotation_gradient_is_finite_for_repeated_singular_values() {
+        // H = I: all singular values equal. R = V Uᵀ is smooth there (it is the polar factor).
+        let h = Tensor::eye(3, DType::F64, &Device::Cpu).unwrap();
+        let pert = uniform(&[3, 3], -0.3, 0.3, 4);
+        check(&[(h + pert).unwrap()], |t| t[0].apply_op1(PolarRotation), 9, 1e-6);
+        let g = rotation_vjp(&Matrix3::identity(), &Matrix3::from_fn(|i, j| (i * 3 + j) as f64));
+        // At H = I, R is the polar factor of Hᵀ = I + dHᵀ: dR = (dHᵀ − dH)/2, so ∂L/∂H = (Gᵀ − G)/2.
+        let g0 = Matrix3::from_fn(|i, j| (i * 3 + j) as f64);
+        assert!((g - (g0.transpose() - g0) / 2.0).abs().max() < 1e-12, "{g}");
+        assert_eq!(rotation_vjp(&Matrix3::zeros(), &g0), Matrix3::zeros());
+    }
+
+    #[test]
+    fn corr_loss_follows_the_reference_formula_and_gradient() {
+        let (p, q, w) = scene(5, 12, false);
+        let (pt, qt) = (rows(&p), rows(&q));
+        let wt = Tensor::new(w.as_slice(), &Device::Cpu).unwrap();
+        let rt = procrustes_t(&pt, &qt, &wt).unwrap();
+        let got = corr_loss_t(&rt, &pt, &qt, &wt).unwrap().to_scalar::<f64>().unwrap();
+        let want = super::super::ransac::corr_loss(&as_pose(&rt), &p, &q, &w);
+        assert!((got - want).abs() < 1e-14 * want.abs(), "{got} vs {want}");
+        check(&[rt, wt, pt.clone()], |t| corr_loss_t(&t[0], &t[2], &qt, &t[1]), 12, 1e-6);
+    }
+
+    /// Random 8-d descriptors, view 1 a noisy permutation of view 0 (so weights spread over
+    /// (0, 1)), a few pixels without depth, top 6 per direction.
+    fn descriptors(seed: u64) -> (Vec<f32>, Vec<f32>, Vec<bool>, Vec<bool>) {
+        let (n, dim) = (24, 8);
+        let mut rng = Rng::new(seed);
+        let f0: Vec<f32> = (0..n * dim).map(|_| rng.normal() as f32).collect();
+        let f1: Vec<f32> = (0..n * dim).map(|i| f0[(i + 5 * dim) % (n * dim)] + 0.6 * rng.normal() as f32).collect();
+        let valid = |k: usize| (0..n).map(|i| i % k != 1).collect::<Vec<_>>();
+        (f0, f1, valid(7), valid(5))
+    }
+
+    #[test]
+    fn ratio_weights_match_the_exact_search_and_its_gradient() {
+        let (f0, f1, v0, v1) = descriptors(8);
+        let (m, plan) = MatchPlan::search(&f0, &f1, 8, &v0, &v1, 6).unwrap();
+        assert_eq!(plan.len(), 12);
+        let t = |f: &[f32]| Tensor::from_vec(f.to_vec(), (24, 8), &Device::Cpu).unwrap();
+        let w: Vec<f32> = ratio_weights_t(&t(&f0), &t(&f1), &plan).unwrap().to_vec1().unwrap();
+        for (a, b) in w.iter().zip(&m.weight) {
+            assert!((a - b).abs() < 1e-6, "{w:?} vs {:?}", m.weight);
+        }
+        assert!(m.weight.iter().any(|&w| w > 0.05 && w < 0.95), "weights not spread: {:?}", m.weight);
+        // Unnormalised rows of different lengths, so the normalisation's gradient matters.
+        let scale = |f: &[f32]| -> Tensor {
+            let x: Vec<f64> = f.iter().enumerate().map(|(i, &v)| v as f64 * (1.0 + (i / 8 % 3) as f64)).collect();
+            Tensor::from_vec(x, (24, 8), &Device::Cpu).unwrap()
+        };
+        check(&[scale(&f0), scale(&f1)], |t| ratio_weights_t(&t[0], &t[1], &plan), 60, 1e-5);
+    }
+
+    #[test]
+    fn bad_plans_and_subsets_are_errors() {
+        let (f0, f1, v0, v1) = descriptors(8);
+        let (m, fwd, bwd) = correspondences_with_knn(&f0, &f1, 8, &v0, &v1, 3);
+        let mut bad = m.clone();
+        bad.idx1[0] = fwd.idx[m.idx0[0] as usize][1];
+        assert!(MatchPlan::from_knn(&bad, &fwd, &bwd, &v0, &v1).is_err());
+        let (p, q, w) = scene(1, 5, false);
+        let wt = Tensor::new(w.as_slice(), &Device::Cpu).unwrap();
+        assert!(align_t(&rows(&p), &rows(&q), &wt, &[]).is_err());
+        assert!(align_t(&rows(&p), &rows(&q), &wt, &[vec![0, 5]]).is_err());
+    }
+
+    // Golden checks on train48 (GOLDEN.md "How it was checked", stages (d) and (e)).
+
+    fn open(name: &str) -> Option<TensorFile> {
+        crate::shared::shared_path(&format!("golden/{name}.safetensors")).map(|p| TensorFile::open(&p).unwrap())
+    }
+
+    /// A golden tensor as a candle tensor of `shape` and `dtype`.
+    fn load(g: &TensorFile, name: &str, shape: &[usize], dtype: DType) -> Tensor {
+        let t = g.f64(name).unwrap();
+        assert_eq!(t.data.len(), shape.iter().product::<usize>(), "{name} is {:?}", t.shape);
+        Tensor::from_vec(t.data, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    /// Max abs difference, that over the max |want|, and the max elementwise relative difference
+    /// among elements with |want| above 1 % of its max.
+    fn agreement(got: &Tensor, want: &Tensor) -> (f64, f64, f64) {
+        let v = |t: &Tensor| -> Vec<f64> { t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap() };
+        let (a, b) = (v(got), v(want));
+        assert_eq!(a.len(), b.len());
+        let abs = a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs()));
+        let top = b.iter().fold(0f64, |m, y| m.max(y.abs()));
+        let big = |(_, y): &(&f64, &f64)| y.abs() > 0.01 * top;
+        let rel = a.iter().zip(&b).filter(big).fold(0f64, |m, (x, y)| m.max((x / y - 1.0).abs()));
+        (abs, abs / top, rel)
+    }
+
+    fn subsets(g: &TensorFile) -> Vec<Vec<usize>> {
+        let s = g.i64("train.align.subsets").unwrap();
+        s.data.chunks_exact(*s.shape.last().unwrap()).map(|c| c.iter().map(|&i| i as usize).collect()).collect()
+    }
+
+    #[test]
+    fn train48_alignment_forward_and_its_vjp_match_the_reference() {
+        let (Some(io), Some(grads)) = (open("train48_io"), open("train48_grads")) else { return };
+        let dt = DType::F32;
+        let p = load(&io, "train.align.corr_P", &[400, 3], dt);
+        let q = load(&io, "train.align.corr_Q", &[400, 3], dt);
+        let w = Var::from_tensor(&load(&io, "train.corr.weight", &[400], dt)).unwrap();
+        let subsets = subsets(&io);
+        let cands = load(&io, "train.align.candidates_Rt", &[10, 3, 4], dt);
+        let mut worst = 0f64;
+        for (k, s) in subsets.iter().enumerate() {
+            let idx = Tensor::from_vec(s.iter().map(|&i| i as u32).collect::<Vec<_>>(), 80, &Device::Cpu).unwrap();
+            let pick = |x: &Tensor| x.index_select(&idx, 0).unwrap();
+            let rt = procrustes_t(&pick(&p), &pick(&q), &pick(w.as_tensor())).unwrap();
+            worst = worst.max(agreement(&rt, &cands.get(k).unwrap()).0);
+        }
+        let a = align_t(&p, &q, w.as_tensor(), &subsets).unwrap();
+        let rt_err = agreement(&a.rt, &load(&io, "train.align.Rt", &[3, 4], dt)).0;
+        let loss = a.corr_loss.to_scalar::<f32>().unwrap();
+        let want_loss = io.f32("train.loss.corr_raw").unwrap().data[0];
+        let loss_err = (loss / want_loss - 1.0).abs();
+        println!("candidates max |ΔRt| {worst:.2e}; chosen |ΔRt| {rt_err:.2e}; corr_raw relative error {loss_err:.2e}");
+        assert!(worst < 1e-6 && rt_err < 1e-6, "candidates {worst}, chosen {rt_err}");
+        assert_eq!(a.best as i64, io.i64("train.align.best_seed").unwrap().data[0]);
+        assert!(loss_err < 1e-6, "corr_raw {loss} vs {want_loss}");
+
+        // Stage (d): the total loss's gradient w.r.t. the weights is the alignment's VJP at
+        // dloss.align.Rt plus 0.1 · the direct ∂corr_loss/∂w (Rt held fixed).
+        let g_rt = load(&grads, "dloss.align.Rt", &[3, 4], dt);
+        let direct = corr_loss_t(&a.rt.detach(), &p, &q, w.as_tensor()).unwrap();
+        let total = ((&a.rt * &g_rt).unwrap().sum_all().unwrap() + (direct * 0.1).unwrap()).unwrap();
+        let gw = total.backward().unwrap().get(w.as_tensor()).unwrap().clone();
+        let (abs, rel, elem) = agreement(&gw, &load(&grads, "dloss.corr.weight", &[400], dt));
+        println!("dloss.corr.weight: max abs err {abs:.2e}, over max |g| {rel:.2e}, elementwise {elem:.2e}");
+        assert!(rel < 1e-6 && elem < 1e-6, "dloss.corr.weight: {abs:.2e} abs, {rel:.2e} / {elem:.2e} rel");
+    }
+
+    #[test]
+    fn train48_weight_vjp_matches_the_reference_feature_gradient() {
+        let (Some(mini), Some(io), Some(grads)) = (open("mini48_io"), open("train48_io"), open("train48_grads")) else {
+            return;
+        };
+        let valid = |v: usize| -> Vec<bool> {
+            mini.points(&format!("batch.points_img_{v}")).unwrap().iter().map(|p| p[2] != 0.0).collect()
+        };
+        let f = |v: usize| io.f32(&format!("train.final.pcs_F_{v}")).unwrap().data;
+        let (m, plan) = MatchPlan::search(&f(0), &f(1), 32, &valid(0), &valid(1), 200).unwrap();
+        let idx = |name: &str| io.i64(name).unwrap().data;
+        assert_eq!(m.idx0.iter().map(|&i| i as i64).collect::<Vec<_>>(), idx("train.corr.idx_0"));
+        assert_eq!(m.idx1.iter().map(|&i| i as i64).collect::<Vec<_>>(), idx("train.corr.idx_1"));
+        let want_w = load(&io, "train.corr.weight", &[400], DType::F32);
+        let cot = load(&grads, "dloss.corr.weight", &[400], DType::F32);
+        for dt in [DType::F32, DType::F64] {
+            let fv: Vec<Var> = (0..2)
+                .map(|v| Var::from_tensor(&load(&io, &format!("train.final.pcs_F_{v}"), &[2304, 32], dt)).unwrap())
+                .collect();
+            let w = ratio_weights_t(fv[0].as_tensor(), fv[1].as_tensor(), &plan).unwrap();
+            let w_abs = agreement(&w, &want_w).0;
+            let g = (w * cot.to_dtype(dt).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+            for (v, var) in fv.iter().enumerate() {
+                let want = load(&grads, &format!("dloss.final.pcs_F_{v}"), &[2304, 32], DType::F64);
+                let (abs, rel, elem) = agreement(g.get(var.as_tensor()).unwrap(), &want);
+                println!(
+                    "{dt:?}: weights max abs err {w_abs:.2e}; dloss.final.pcs_F_{v} max abs err {abs:.2e}, \
+                     over max |g| {rel:.2e}, elementwise {elem:.2e}"
+                );
+                assert!(
+                    w_abs < 1e-6 && rel < 2e-6 && elem < 2e-5,
+                    "{dt:?} view {v}: {w_abs:.2e}, {abs:.2e}, {rel:.2e}"
+                );
+            }
+        }
+    }
+}
