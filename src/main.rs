@@ -131,7 +131,37 @@ enum Cmd {
         merge_index: Option<PathBuf>,
     },
     /// Train PointMBF without labels through the differentiable renderer.
-    Train,
+    Train {
+        #[arg(long, default_value = "work")]
+        work: PathBuf,
+        /// Run directory: last.safetensors, best.safetensors, metrics.csv, loss.png.
+        #[arg(long)]
+        out: PathBuf,
+        /// A TOML file with a [train] table (a pipelines/*.toml or a standalone one).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long)]
+        epochs: Option<usize>,
+        /// Stop after this many optimiser steps in all.
+        #[arg(long)]
+        max_steps: Option<u64>,
+        /// Pairs per batch (the reference: 8).
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Validate and checkpoint every N steps.
+        #[arg(long)]
+        val_every: Option<u64>,
+        /// Also write OUT/last.safetensors every N steps.
+        #[arg(long)]
+        checkpoint_every: Option<u64>,
+        /// Continue from OUT/last.safetensors (same data order and random draws).
+        #[arg(long)]
+        resume: bool,
+    },
     /// Register the pairs of a split and write a per-pair metrics table (reads the shards).
     Eval {
         #[arg(long, default_value = "work")]
@@ -220,10 +250,6 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     Ok((i - 1, n))
 }
 
-fn not_built(stage: &str) -> anyhow::Result<()> {
-    anyhow::bail!("`{stage}` is not built yet in this version of mbf-pipe")
-}
-
 fn main() -> std::process::ExitCode {
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -298,7 +324,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", mbf_pipe::pipeline::describe_prepare(&s, &out));
             }
         }
-        Cmd::Train => not_built("train")?,
+        Cmd::Train { work, out, config, variant, epochs, max_steps, batch, seed, val_every, checkpoint_every, resume } => {
+            let mut cfg = match config {
+                Some(p) => mbf_pipe::train::load_config(&p)?,
+                None => mbf_pipe::train::TrainConfig::default(),
+            };
+            cfg.variant = variant.unwrap_or(cfg.variant);
+            cfg.epochs = epochs.unwrap_or(cfg.epochs);
+            cfg.max_steps = max_steps.or(cfg.max_steps);
+            cfg.batch = batch.unwrap_or(cfg.batch);
+            cfg.seed = seed.unwrap_or(cfg.seed);
+            cfg.val_every = val_every.unwrap_or(cfg.val_every);
+            cfg.checkpoint_every = checkpoint_every.or(cfg.checkpoint_every);
+            let s = mbf_pipe::train::train(&work, &out, &cfg, resume)?;
+            println!("{}", mbf_pipe::pipeline::describe_train(&s));
+        }
         Cmd::Eval { work, split, method, checkpoint, variant, k_v2g, bn_mode, seed, limit, out } => {
             let opts = EvalOptions { split, method, seed, limit, checkpoint, variant, k_v2g, bn: bn_mode };
             let rows = mbf_pipe::eval::run::evaluate(&work, &opts)?;

@@ -74,7 +74,7 @@ pub struct PipelineConfig {
     pub work: PathBuf,
     #[serde(default)]
     pub dataset: DatasetChoice,
-    /// Stages to run in order: synth, ingest, pairs, prepare (later: train, eval, report).
+    /// Stages to run in order: synth, ingest, pairs, prepare, train.
     pub stages: Vec<String>,
     #[serde(default)]
     pub synth: Option<SynthSection>,
@@ -82,6 +82,10 @@ pub struct PipelineConfig {
     pub pairs: PairsSection,
     #[serde(default)]
     pub prepare: PrepareSection,
+    /// The `train` stage's settings; its run directory is `run` (default WORK/../run).
+    #[serde(default)]
+    pub train: crate::train::TrainConfig,
+    pub run: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -119,6 +123,19 @@ pub struct PairsSection {
     pub pair_lists: Vec<PathBuf>,
 }
 
+pub fn describe_train(s: &crate::train::TrainSummary) -> String {
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "-".into());
+    let from = s.resumed_from.map(|k| format!(" (resumed at step {k})")).unwrap_or_default();
+    format!(
+        "train: {} steps{from}; validation loss {} -> {} (best {}) -> {}",
+        s.steps,
+        f(s.first_val),
+        f(s.last_val),
+        f(s.best_val),
+        s.out.display()
+    )
+}
+
 pub fn load_config(path: &Path) -> Result<PipelineConfig> {
     let text = crate::io::text::read_text(path)?;
     let mut cfg: PipelineConfig = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
@@ -126,6 +143,7 @@ pub fn load_config(path: &Path) -> Result<PipelineConfig> {
     let rel = |p: &Path| if p.is_absolute() { p.to_owned() } else { base.join(p) };
     cfg.data_root = rel(&cfg.data_root);
     cfg.work = rel(&cfg.work);
+    cfg.run = cfg.run.as_deref().map(rel);
     cfg.pairs.split_file = cfg.pairs.split_file.as_deref().map(rel);
     cfg.pairs.pair_lists = cfg.pairs.pair_lists.iter().map(|p| rel(p)).collect();
     Ok(cfg)
@@ -172,6 +190,11 @@ pub fn run_config(path: &Path) -> Result<()> {
                     ..PrepareOptions::default()
                 };
                 println!("{}", describe_prepare(&crate::prep::run::run(&cfg.data_root, &cfg.work, &opts)?, &cfg.work));
+            }
+            "train" => {
+                let run = cfg.run.clone().unwrap_or_else(|| cfg.work.with_file_name("run"));
+                // Scheduled runs pick up where an interrupted one stopped.
+                println!("{}", describe_train(&crate::train::train(&cfg.work, &run, &cfg.train, true)?));
             }
             other => return Err(Error::format(path, format!("stage `{other}` is unknown or not built yet"))),
         }

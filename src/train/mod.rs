@@ -1,0 +1,283 @@
+//! `mbf-pipe train`: the unsupervised trainer (reference.md 7) over prepared shards. Every
+//! random draw (data order, RANSAC subsets) derives from the seed and the step, so a run
+//! resumed from its last checkpoint ends with the same weights as an uninterrupted one.
+
+pub mod adam;
+pub mod checkpoint;
+pub mod log;
+pub mod step;
+
+use crate::error::{Error, Result};
+use crate::model::batch::NetBatch;
+use crate::model::net::PointMbf;
+use crate::model::params::Params;
+use crate::model::{BnMode, Ctx, NetConfig};
+use crate::pairs::{self, PairRecord};
+use crate::prep::frame::PreparedFrame;
+use crate::prep::reader::ShardStore;
+use crate::rng::Rng;
+use adam::{Adam, AdamConfig};
+use candle_core::{DType, Tensor};
+use checkpoint::TrainState;
+use log::MetricRow;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use step::{pair_loss, LossConfig, Terms};
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Network variant (see `model::config::VARIANTS`).
+    pub variant: String,
+    /// Pairs per batch (the reference: 8).
+    pub batch: usize,
+    pub epochs: usize,
+    /// Stop after this many optimiser steps in all (None: `epochs` full passes).
+    pub max_steps: Option<u64>,
+    /// The reference trains with seed 8.
+    pub seed: u64,
+    /// Image neighbours per point in V2G while training (train.py: 16).
+    pub k_v2g: usize,
+    /// Validate (and checkpoint) every this many steps, and at the end.
+    pub val_every: u64,
+    /// Write `last.safetensors` every this many steps (None: at each validation).
+    pub checkpoint_every: Option<u64>,
+    /// Validation pairs used (the first N of the split; None: all).
+    pub val_pairs: Option<usize>,
+    pub train_split: String,
+    pub val_split: String,
+    pub adam: AdamConfig,
+    pub loss: LossConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            variant: "full".into(),
+            batch: 8,
+            epochs: 1,
+            max_steps: None,
+            seed: 8,
+            k_v2g: 16,
+            val_every: 5000,
+            checkpoint_every: None,
+            val_pairs: None,
+            train_split: "train".into(),
+            val_split: "valid".into(),
+            adam: AdamConfig::default(),
+            loss: LossConfig::default(),
+        }
+    }
+}
+
+/// The `[train]` table of a TOML file (defaults where it is absent or silent).
+pub fn load_config(path: &Path) -> Result<TrainConfig> {
+    let text = crate::io::text::read_text(path)?;
+    let bad = |e: &dyn std::fmt::Display| Error::format(path, e.to_string());
+    let v: toml::Table = toml::from_str(&text).map_err(|e| bad(&e))?;
+    match v.get("train") {
+        Some(t) => t.clone().try_into().map_err(|e: toml::de::Error| bad(&e)),
+        None => Ok(TrainConfig::default()),
+    }
+}
+
+pub struct TrainSummary {
+    pub steps: u64,
+    pub resumed_from: Option<u64>,
+    pub first_val: Option<f64>,
+    pub last_val: Option<f64>,
+    pub best_val: Option<f64>,
+    pub out: PathBuf,
+}
+
+fn net_config(cfg: &TrainConfig) -> Result<NetConfig> {
+    let mut net = NetConfig::variant(&cfg.variant).ok_or_else(|| {
+        Error::Invalid(format!("unknown variant `{}` (known: {})", cfg.variant, crate::model::config::VARIANTS.join(", ")))
+    })?;
+    net.k_v2g = Some(cfg.k_v2g);
+    Ok(net)
+}
+
+fn candle(e: candle_core::Error, what: &str) -> Error {
+    Error::Invalid(format!("{what}: {e}"))
+}
+
+/// The pairs of step `s`: epoch-wise permutations of the training pairs, batches in order
+/// (a last incomplete batch is dropped, as the reference's loader does).
+fn batch_of(pairs: &[PairRecord], batch: usize, seed: u64, s: u64) -> Vec<PairRecord> {
+    let per_epoch = (pairs.len() / batch).max(1) as u64;
+    let (epoch, pos) = (s / per_epoch, (s % per_epoch) as usize);
+    let mut order: Vec<usize> = (0..pairs.len()).collect();
+    let mut rng = Rng::derive(seed, 1_000_000 + epoch);
+    for i in (1..order.len()).rev() {
+        order.swap(i, rng.below(i as u64 + 1) as usize);
+    }
+    order[pos * batch..((pos + 1) * batch).min(order.len())].iter().map(|&i| pairs[i].clone()).collect()
+}
+
+struct Trainer<'a> {
+    cfg: &'a TrainConfig,
+    store: ShardStore,
+    net: PointMbf,
+    params: std::sync::Arc<Params>,
+}
+
+impl Trainer<'_> {
+    fn frames(&self, pairs: &[PairRecord]) -> Result<(Vec<PreparedFrame>, Vec<PreparedFrame>)> {
+        let mut v0 = Vec::new();
+        let mut v1 = Vec::new();
+        for p in pairs {
+            v0.push(self.store.get(&p.sequence, p.frame0)?);
+            v1.push(self.store.get(&p.sequence, p.frame1)?);
+        }
+        Ok((v0, v1))
+    }
+
+    /// The batch-mean loss (a graph to differentiate when `ctx` trains) and its terms.
+    fn loss(&self, pairs: &[PairRecord], ctx: &Ctx, seed: u64, step: u64) -> Result<(Tensor, Terms)> {
+        let (v0, v1) = self.frames(pairs)?;
+        let slots: Vec<&PreparedFrame> = v0.iter().chain(&v1).collect();
+        let batch = NetBatch::from_frames(&slots)?;
+        let what = || format!("step {step}, pairs {}", describe(pairs));
+        let f = self.net.forward(&batch, ctx).map_err(|e| candle(e, &what()))?;
+        let n = pairs.len();
+        let mut total: Option<Tensor> = None;
+        let mut terms = Terms::default();
+        for b in 0..n {
+            let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
+            let (f0, f1) = (f.get(b).map_err(|e| candle(e, &what()))?, f.get(n + b).map_err(|e| candle(e, &what()))?);
+            let (l, t) = pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, pair_seed).map_err(|e| candle(e, &what()))?;
+            if !t.total.is_finite() {
+                return Err(Error::Invalid(format!(
+                    "non-finite loss at step {step} in pair {} ({t:?}); stopping (nothing is skipped)",
+                    describe(&pairs[b..b + 1])
+                )));
+            }
+            terms.add(&t, 1.0 / n as f64);
+            total = Some(match total {
+                Some(s) => (s + l).map_err(|e| candle(e, &what()))?,
+                None => l,
+            });
+        }
+        let total = (total.expect("a batch has pairs") / n as f64).map_err(|e| candle(e, &what()))?;
+        Ok((total, terms))
+    }
+
+    fn validate(&self, pairs: &[PairRecord]) -> Result<Terms> {
+        let mut mean = Terms::default();
+        for (i, p) in pairs.iter().enumerate() {
+            let ctx = Ctx::inference(BnMode::Eval);
+            let (_, t) = self.loss(std::slice::from_ref(p), &ctx, self.cfg.seed ^ 0x5eed_0000, i as u64)?;
+            mean.add(&t, 1.0 / pairs.len() as f64);
+        }
+        Ok(mean)
+    }
+}
+
+fn describe(pairs: &[PairRecord]) -> String {
+    pairs.iter().map(|p| format!("{} {}/{}", p.sequence, p.frame0, p.frame1)).collect::<Vec<_>>().join(", ")
+}
+
+pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result<TrainSummary> {
+    let net_cfg = net_config(cfg)?;
+    if cfg.batch == 0 {
+        return Err(Error::Invalid("batch must be at least 1".into()));
+    }
+    let train_pairs = pairs::read_manifest(work, &cfg.train_split)?;
+    if train_pairs.len() < cfg.batch {
+        return Err(Error::Invalid(format!(
+            "{} `{}` pairs for batches of {}: prepare more data or use a smaller --batch",
+            train_pairs.len(),
+            cfg.train_split,
+            cfg.batch
+        )));
+    }
+    let mut val_pairs = pairs::read_manifest(work, &cfg.val_split).unwrap_or_default();
+    if let Some(n) = cfg.val_pairs {
+        val_pairs.truncate(n);
+    }
+    let store = ShardStore::open(work)?;
+    if let Some(p) = train_pairs.iter().chain(&val_pairs).find(|p| !store.contains(&p.sequence, p.frame0) || !store.contains(&p.sequence, p.frame1)) {
+        return Err(Error::Invalid(format!(
+            "pair {} {}/{} is not prepared; run `mbf-pipe prepare --splits {},{}`",
+            p.sequence, p.frame0, p.frame1, cfg.train_split, cfg.val_split
+        )));
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let last = out.join("last.safetensors");
+    let (params, mut adam, mut state, mut rows) = if resume && last.exists() {
+        let c = checkpoint::load(&last)?;
+        if c.net != net_cfg {
+            return Err(Error::format(&last, format!("was trained as {:?}, asked to continue as {:?}", c.net, net_cfg)));
+        }
+        let rows = log::read(&out.join("metrics.csv"), c.state.step)?;
+        (Params::from_tensors(c.tensors), c.adam, c.state, rows)
+    } else if last.exists() {
+        return Err(Error::Invalid(format!("{} holds a run already: pass --resume, or choose another --out", out.display())));
+    } else {
+        (Params::seeded(cfg.seed), Adam::new(cfg.adam.clone()), TrainState { step: 0, best_val: None, best_step: None }, Vec::new())
+    };
+    adam.cfg = cfg.adam.clone();
+    let resumed_from = (state.step > 0).then_some(state.step);
+    let net = PointMbf::new(&net_cfg, &params.var_builder(DType::F32)).map_err(|e| candle(e, "building the network"))?;
+    let tr = Trainer { cfg, store, net, params: params.clone() };
+    let per_epoch = (train_pairs.len() / cfg.batch) as u64;
+    let total = cfg.max_steps.unwrap_or(per_epoch * cfg.epochs as u64);
+    let ckpt_every = cfg.checkpoint_every.unwrap_or(cfg.val_every).max(1);
+    let progress = crate::progress::bar(total, "train");
+    progress.set_position(state.step);
+    let mut first_val = rows.iter().find(|r| r.split == "valid").map(|r| r.total);
+    let mut last_val = rows.iter().rev().find(|r| r.split == "valid").map(|r| r.total);
+    if state.step == 0 && !val_pairs.is_empty() {
+        // Validation at step 0 (as the reference): the untrained network's loss.
+        let v = tr.validate(&val_pairs)?;
+        rows.push(MetricRow::new(0, "valid", &v, 0.0));
+        first_val = Some(v.total);
+        last_val = first_val;
+    }
+    let started = Instant::now();
+    let start_step = state.step;
+    while state.step < total {
+        let s = state.step;
+        let pairs = batch_of(&train_pairs, cfg.batch, cfg.seed, s);
+        let ctx = Ctx::training();
+        let t = Instant::now();
+        let (loss, terms) = tr.loss(&pairs, &ctx, cfg.seed, s)?;
+        let grads = loss.backward().map_err(|e| candle(e, &format!("backward at step {s}")))?;
+        let vars = params.vars();
+        adam.update(&vars, &grads).map_err(|e| candle(e, &format!("Adam at step {s}")))?;
+        for (name, value) in ctx.bn_updates.borrow().iter() {
+            let var = params.var(name).ok_or_else(|| Error::Invalid(format!("no running statistic `{name}`")))?;
+            var.set(value).map_err(|e| candle(e, name))?;
+        }
+        state.step += 1;
+        let secs = t.elapsed().as_secs_f64();
+        rows.push(MetricRow::new(state.step, "train", &terms, secs));
+        let rate = (state.step - start_step) as f64 / started.elapsed().as_secs_f64();
+        progress.set_message(format!("loss {:.4} ({:.2} steps/s)", terms.total, rate));
+        progress.set_position(state.step);
+        let end = state.step == total;
+        if (state.step % cfg.val_every.max(1) == 0 || end) && !val_pairs.is_empty() {
+            let v = tr.validate(&val_pairs)?;
+            rows.push(MetricRow::new(state.step, "valid", &v, 0.0));
+            last_val = Some(v.total);
+            if state.best_val.is_none_or(|b| v.total < b) {
+                state.best_val = Some(v.total);
+                state.best_step = Some(state.step);
+                checkpoint::save(&out.join("best.safetensors"), &params.vars(), &adam, &net_cfg, &state)?;
+            }
+        }
+        if state.step % ckpt_every == 0 || state.step % cfg.val_every.max(1) == 0 || end {
+            // The log first: a checkpoint never refers to steps the log lacks.
+            log::write(&out.join("metrics.csv"), &rows)?;
+            checkpoint::save(&last, &params.vars(), &adam, &net_cfg, &state)?;
+        }
+    }
+    progress.finish_and_clear();
+    log::write(&out.join("metrics.csv"), &rows)?;
+    log::plot(&rows, &out.join("loss.png"))?;
+    if state.step == start_step {
+        checkpoint::save(&last, &params.vars(), &adam, &net_cfg, &state)?;
+    }
+    Ok(TrainSummary { steps: state.step, resumed_from, first_val, last_val, best_val: state.best_val, out: out.to_owned() })
+}

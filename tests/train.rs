@@ -1,0 +1,100 @@
+//! The trainer end to end on synthetic shards (32x32 views for speed): a run killed with
+//! kill -9 and resumed ends with exactly the weights of an uninterrupted run; a finished run
+//! refuses to be overwritten; the log, curve and checkpoints are written; the checkpoint
+//! drives `eval --method pointmbf`.
+
+use mbf_pipe::eval::run::{evaluate, EvalOptions, Method};
+use mbf_pipe::pairs::Split;
+use mbf_pipe::prep::run::{self, PrepareOptions};
+use mbf_pipe::synth::{synthesize, SynthConfig, SynthLayout};
+use std::path::Path;
+use std::process::Command;
+
+fn prepared(dir: &Path) -> std::path::PathBuf {
+    let (root, work) = (dir.join("data"), dir.join("work"));
+    let cfg =
+        SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 3, frames: 61, seed: 3, depth_size: (96, 72), ..SynthConfig::default() };
+    synthesize(&cfg, &root).unwrap();
+    let opts = PrepareOptions { size: 32, splits: vec![Split::Train, Split::Valid, Split::Test], ..PrepareOptions::default() };
+    run::run(&root, &work, &opts).unwrap();
+    work
+}
+
+fn train_cmd(work: &Path, out: &Path, steps: u64) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_mbf-pipe"));
+    c.args(["train", "--work"]).arg(work).arg("--out").arg(out);
+    c.args(["--batch", "2", "--val-every", "3", "--checkpoint-every", "1", "--max-steps", &steps.to_string()]);
+    c
+}
+
+/// Network tensors of a checkpoint (name -> f32 bits), Adam moments included.
+fn tensors(path: &Path) -> Vec<(String, Vec<u32>)> {
+    let f = mbf_pipe::io::tensors::TensorFile::open(path).unwrap();
+    f.names().into_iter().map(|n| (n.clone(), f.f32(&n).unwrap().data.iter().map(|x| x.to_bits()).collect())).collect()
+}
+
+#[test]
+fn killed_and_resumed_run_ends_with_the_uninterrupted_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let st = train_cmd(&work, &a, 5).output().unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    for f in ["last.safetensors", "best.safetensors", "metrics.csv", "loss.png"] {
+        assert!(a.join(f).exists(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains(",train,")).count(), 5, "{log}");
+    assert!(log.lines().any(|l| l.starts_with("0,valid,")), "validation at step 0:\n{log}");
+    // Kill the second run once its first checkpoint is on disk, then resume it.
+    let mut child = train_cmd(&work, &b, 5).spawn().unwrap();
+    let ckpt = b.join("last.safetensors");
+    while !ckpt.exists() {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before a checkpoint appeared");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let again = train_cmd(&work, &b, 5).output().unwrap();
+    assert!(!again.status.success(), "a second run over a finished one must refuse without --resume");
+    let resumed = train_cmd(&work, &b, 5).arg("--resume").output().unwrap();
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(String::from_utf8_lossy(&resumed.stdout).contains("resumed at step"));
+    assert_eq!(tensors(&a.join("last.safetensors")), tensors(&ckpt), "resumed weights differ");
+    assert_eq!(std::fs::read_to_string(b.join("metrics.csv")).unwrap().lines().filter(|l| l.contains(",train,")).count(), 5);
+    // The trained checkpoint evaluates (the variant comes from its metadata).
+    let opts = EvalOptions { method: Method::Pointmbf, checkpoint: Some(a.join("last.safetensors")), ..EvalOptions::default() };
+    let rows = evaluate(&work, &opts).unwrap();
+    assert!(!rows.is_empty() && rows.iter().all(|r| r.n_corr == Some(400) && r.train_set == "last"));
+}
+
+#[test]
+fn visual_only_variant_trains_its_visual_weights_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let cfg = mbf_pipe::train::TrainConfig {
+        variant: "visual".into(),
+        batch: 2,
+        max_steps: Some(6),
+        val_every: 100,
+        train_split: "train".into(),
+        adam: mbf_pipe::train::adam::AdamConfig { lr: 1e-3, ..Default::default() },
+        ..Default::default()
+    };
+    let s = mbf_pipe::train::train(&work, &tmp.path().join("run"), &cfg, false).unwrap();
+    assert_eq!(s.steps, 6);
+    let log = std::fs::read_to_string(tmp.path().join("run/metrics.csv")).unwrap();
+    let train: Vec<f64> =
+        log.lines().filter(|l| l.contains(",train,")).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert!(train.iter().all(|x| x.is_finite() && *x > 0.0), "{train:?}");
+    // Its weights moved from the seeded initialisation; it holds no geometric branch.
+    let init = mbf_pipe::model::params::Params::seeded(cfg.seed);
+    let net = mbf_pipe::model::NetConfig::variant("visual").unwrap();
+    mbf_pipe::model::net::PointMbf::new(&net, &init.var_builder(candle_core::DType::F32)).unwrap();
+    let last = tensors(&tmp.path().join("run/last.safetensors"));
+    assert!(last.iter().all(|(n, _)| !n.starts_with("pcd_") && !n.starts_with("fuse_")));
+    let name = "cnn_pre_stages.0.conv.weight";
+    let before: Vec<u32> = init.var(name).unwrap().as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect();
+    let after = &last.iter().find(|(n, _)| n == name).unwrap().1;
+    assert_ne!(&before, after, "training did not change {name}");
+}
