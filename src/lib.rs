@@ -15,6 +15,7 @@ pub mod pipeline;
 pub mod prep;
 pub mod progress;
 pub mod register;
+pub mod render;
 pub mod report;
 pub mod rng;
 pub mod shared;
