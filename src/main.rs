@@ -324,7 +324,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", mbf_pipe::pipeline::describe_prepare(&s, &out));
             }
         }
-        Cmd::Train { work, out, config, variant, epochs, max_steps, batch, seed, val_every, checkpoint_every, resume } => {
+        Cmd::Train {
+            work,
+            out,
+            config,
+            variant,
+            epochs,
+            max_steps,
+            batch,
+            seed,
+            val_every,
+            checkpoint_every,
+            resume,
+        } => {
             let mut cfg = match config {
                 Some(p) => mbf_pipe::train::load_config(&p)?,
                 None => mbf_pipe::train::TrainConfig::default(),

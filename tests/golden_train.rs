@@ -44,7 +44,8 @@ fn train48_network_gradients_and_running_stats_match() {
         println!("train.final.pcs_F_{v}: max abs {err:.3e} (scale {scale:.3})");
         assert!(err <= 1e-4 * scale);
     }
-    let cot: Vec<f32> = [0, 1].iter().flat_map(|v| grads.f32(&format!("dloss.final.pcs_F_{v}")).unwrap().data).collect();
+    let cot: Vec<f32> =
+        [0, 1].iter().flat_map(|v| grads.f32(&format!("dloss.final.pcs_F_{v}")).unwrap().data).collect();
     let cot = Tensor::from_vec(cot, f.dims(), f.device()).unwrap();
     let g = (f * cot).unwrap().sum_all().unwrap().backward().unwrap();
     let mut worst = (0f64, String::new());

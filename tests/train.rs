@@ -12,10 +12,17 @@ use std::process::Command;
 
 fn prepared(dir: &Path) -> std::path::PathBuf {
     let (root, work) = (dir.join("data"), dir.join("work"));
-    let cfg =
-        SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 3, frames: 61, seed: 3, depth_size: (96, 72), ..SynthConfig::default() };
+    let cfg = SynthConfig {
+        layout: SynthLayout::ThreeDMatch,
+        scenes: 3,
+        frames: 61,
+        seed: 3,
+        depth_size: (96, 72),
+        ..SynthConfig::default()
+    };
     synthesize(&cfg, &root).unwrap();
-    let opts = PrepareOptions { size: 32, splits: vec![Split::Train, Split::Valid, Split::Test], ..PrepareOptions::default() };
+    let opts =
+        PrepareOptions { size: 32, splits: vec![Split::Train, Split::Valid, Split::Test], ..PrepareOptions::default() };
     run::run(&root, &work, &opts).unwrap();
     work
 }
@@ -61,9 +68,16 @@ fn killed_and_resumed_run_ends_with_the_uninterrupted_weights() {
     assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
     assert!(String::from_utf8_lossy(&resumed.stdout).contains("resumed at step"));
     assert_eq!(tensors(&a.join("last.safetensors")), tensors(&ckpt), "resumed weights differ");
-    assert_eq!(std::fs::read_to_string(b.join("metrics.csv")).unwrap().lines().filter(|l| l.contains(",train,")).count(), 5);
+    assert_eq!(
+        std::fs::read_to_string(b.join("metrics.csv")).unwrap().lines().filter(|l| l.contains(",train,")).count(),
+        5
+    );
     // The trained checkpoint evaluates (the variant comes from its metadata).
-    let opts = EvalOptions { method: Method::Pointmbf, checkpoint: Some(a.join("last.safetensors")), ..EvalOptions::default() };
+    let opts = EvalOptions {
+        method: Method::Pointmbf,
+        checkpoint: Some(a.join("last.safetensors")),
+        ..EvalOptions::default()
+    };
     let rows = evaluate(&work, &opts).unwrap();
     assert!(!rows.is_empty() && rows.iter().all(|r| r.n_corr == Some(400) && r.train_set == "last"));
 }
@@ -94,7 +108,17 @@ fn visual_only_variant_trains_its_visual_weights_only() {
     let last = tensors(&tmp.path().join("run/last.safetensors"));
     assert!(last.iter().all(|(n, _)| !n.starts_with("pcd_") && !n.starts_with("fuse_")));
     let name = "cnn_pre_stages.0.conv.weight";
-    let before: Vec<u32> = init.var(name).unwrap().as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect();
+    let before: Vec<u32> = init
+        .var(name)
+        .unwrap()
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect();
     let after = &last.iter().find(|(n, _)| n == name).unwrap().1;
     assert_ne!(&before, after, "training did not change {name}");
 }

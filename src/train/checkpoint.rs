@@ -42,7 +42,9 @@ pub fn save(path: &Path, vars: &BTreeMap<String, Var>, adam: &Adam, net: &NetCon
     }
     let views: Vec<(String, safetensors::tensor::TensorView)> = data
         .iter()
-        .map(|(n, s, b)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map(|v| (n.clone(), v)))
+        .map(|(n, s, b)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map(|v| (n.clone(), v))
+        })
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| fail(&e))?;
     let mut meta = HashMap::new();

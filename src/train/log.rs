@@ -69,7 +69,12 @@ pub fn read(path: &Path, step: u64) -> Result<Vec<MetricRow>> {
 pub fn plot(rows: &[MetricRow], path: &Path) -> Result<()> {
     let text = crate::report::cdf::register_font();
     let err = |e: &dyn std::fmt::Display| Error::format(path, format!("plotting failed: {e}"));
-    let series = |split: &str| rows.iter().filter(|r| r.split == split && r.total.is_finite()).map(|r| (r.step as f64, r.total)).collect::<Vec<_>>();
+    let series = |split: &str| {
+        rows.iter()
+            .filter(|r| r.split == split && r.total.is_finite())
+            .map(|r| (r.step as f64, r.total))
+            .collect::<Vec<_>>()
+    };
     let (train, valid) = (series("train"), series("valid"));
     let xmax = rows.iter().map(|r| r.step).max().unwrap_or(1).max(1) as f64;
     let ymax = train.iter().chain(&valid).map(|p| p.1).fold(0f64, f64::max).max(1e-6) * 1.05;

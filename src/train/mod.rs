@@ -92,7 +92,11 @@ pub struct TrainSummary {
 
 fn net_config(cfg: &TrainConfig) -> Result<NetConfig> {
     let mut net = NetConfig::variant(&cfg.variant).ok_or_else(|| {
-        Error::Invalid(format!("unknown variant `{}` (known: {})", cfg.variant, crate::model::config::VARIANTS.join(", ")))
+        Error::Invalid(format!(
+            "unknown variant `{}` (known: {})",
+            cfg.variant,
+            crate::model::config::VARIANTS.join(", ")
+        ))
     })?;
     net.k_v2g = Some(cfg.k_v2g);
     Ok(net)
@@ -119,7 +123,6 @@ struct Trainer<'a> {
     cfg: &'a TrainConfig,
     store: ShardStore,
     net: PointMbf,
-    params: std::sync::Arc<Params>,
 }
 
 impl Trainer<'_> {
@@ -146,7 +149,8 @@ impl Trainer<'_> {
         for b in 0..n {
             let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
             let (f0, f1) = (f.get(b).map_err(|e| candle(e, &what()))?, f.get(n + b).map_err(|e| candle(e, &what()))?);
-            let (l, t) = pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, pair_seed).map_err(|e| candle(e, &what()))?;
+            let (l, t) =
+                pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, pair_seed).map_err(|e| candle(e, &what()))?;
             if !t.total.is_finite() {
                 return Err(Error::Invalid(format!(
                     "non-finite loss at step {step} in pair {} ({t:?}); stopping (nothing is skipped)",
@@ -197,7 +201,11 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
         val_pairs.truncate(n);
     }
     let store = ShardStore::open(work)?;
-    if let Some(p) = train_pairs.iter().chain(&val_pairs).find(|p| !store.contains(&p.sequence, p.frame0) || !store.contains(&p.sequence, p.frame1)) {
+    if let Some(p) = train_pairs
+        .iter()
+        .chain(&val_pairs)
+        .find(|p| !store.contains(&p.sequence, p.frame0) || !store.contains(&p.sequence, p.frame1))
+    {
         return Err(Error::Invalid(format!(
             "pair {} {}/{} is not prepared; run `mbf-pipe prepare --splits {},{}`",
             p.sequence, p.frame0, p.frame1, cfg.train_split, cfg.val_split
@@ -208,19 +216,31 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
     let (params, mut adam, mut state, mut rows) = if resume && last.exists() {
         let c = checkpoint::load(&last)?;
         if c.net != net_cfg {
-            return Err(Error::format(&last, format!("was trained as {:?}, asked to continue as {:?}", c.net, net_cfg)));
+            return Err(Error::format(
+                &last,
+                format!("was trained as {:?}, asked to continue as {:?}", c.net, net_cfg),
+            ));
         }
         let rows = log::read(&out.join("metrics.csv"), c.state.step)?;
         (Params::from_tensors(c.tensors), c.adam, c.state, rows)
     } else if last.exists() {
-        return Err(Error::Invalid(format!("{} holds a run already: pass --resume, or choose another --out", out.display())));
+        return Err(Error::Invalid(format!(
+            "{} holds a run already: pass --resume, or choose another --out",
+            out.display()
+        )));
     } else {
-        (Params::seeded(cfg.seed), Adam::new(cfg.adam.clone()), TrainState { step: 0, best_val: None, best_step: None }, Vec::new())
+        (
+            Params::seeded(cfg.seed),
+            Adam::new(cfg.adam.clone()),
+            TrainState { step: 0, best_val: None, best_step: None },
+            Vec::new(),
+        )
     };
     adam.cfg = cfg.adam.clone();
     let resumed_from = (state.step > 0).then_some(state.step);
-    let net = PointMbf::new(&net_cfg, &params.var_builder(DType::F32)).map_err(|e| candle(e, "building the network"))?;
-    let tr = Trainer { cfg, store, net, params: params.clone() };
+    let net =
+        PointMbf::new(&net_cfg, &params.var_builder(DType::F32)).map_err(|e| candle(e, "building the network"))?;
+    let tr = Trainer { cfg, store, net };
     let per_epoch = (train_pairs.len() / cfg.batch) as u64;
     let total = cfg.max_steps.unwrap_or(per_epoch * cfg.epochs as u64);
     let ckpt_every = cfg.checkpoint_every.unwrap_or(cfg.val_every).max(1);
@@ -279,5 +299,12 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
     if state.step == start_step {
         checkpoint::save(&last, &params.vars(), &adam, &net_cfg, &state)?;
     }
-    Ok(TrainSummary { steps: state.step, resumed_from, first_val, last_val, best_val: state.best_val, out: out.to_owned() })
+    Ok(TrainSummary {
+        steps: state.step,
+        resumed_from,
+        first_val,
+        last_val,
+        best_val: state.best_val,
+        out: out.to_owned(),
+    })
 }

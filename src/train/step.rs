@@ -96,7 +96,14 @@ fn render_loss(target: &View, source: &View, rt: &Tensor, inverse: bool, cfg: &L
 
 /// The loss of one pair from its descriptors f0, f1 ([HW, 32] rows of the network output);
 /// `seed` draws the RANSAC subsets.
-pub fn pair_loss(f0: &Tensor, f1: &Tensor, v0: &PreparedFrame, v1: &PreparedFrame, cfg: &LossConfig, seed: u64) -> Result<(Tensor, Terms)> {
+pub fn pair_loss(
+    f0: &Tensor,
+    f1: &Tensor,
+    v0: &PreparedFrame,
+    v1: &PreparedFrame,
+    cfg: &LossConfig,
+    seed: u64,
+) -> Result<(Tensor, Terms)> {
     let (a, b) = (View::new(v0)?, View::new(v1)?);
     let valid = |f: &PreparedFrame| f.img_pts[0].iter().map(|q| q[2] != 0.0).collect::<Vec<_>>();
     let d0: Vec<f32> = f0.detach().flatten_all()?.to_vec1()?;
