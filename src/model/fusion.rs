@@ -3,6 +3,7 @@
 
 use super::batch::{Level, Table};
 use super::kpconv::Unary;
+use super::ops::act::relu;
 use super::ops::gather::{gather_max, gather_rows};
 use super::visual::{BatchNorm, Conv2d, ConvInit};
 use super::Ctx;
@@ -43,7 +44,7 @@ impl G2v {
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
         let cat = Tensor::cat(&[feat_i, &rows_image(&mapped, s, h, w)?], 1)?;
-        let fused = self.bn.forward(&self.conv.forward(&cat)?, ctx)?.relu()?;
+        let fused = relu(&self.bn.forward(&self.conv.forward(&cat)?, ctx)?)?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);
         Ok(fused)
     }

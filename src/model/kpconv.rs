@@ -25,7 +25,7 @@ pub fn instance_norm(x: &Tensor) -> Result<Tensor> {
 }
 
 pub fn leaky(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::leaky_relu(x, LEAKY)
+    super::ops::act::leaky_relu(x, LEAKY)
 }
 
 /// A bias-free Linear, PyTorch layout [out, in], default init U(+-1/sqrt(in)).

@@ -1,6 +1,7 @@
 //! The visual branch (reference.md 3.1): a ResNet18 encoder without max pooling and a
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
+use super::ops::act::{prelu, relu};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -149,7 +150,7 @@ impl ConvBlock {
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
         let y = self.bn.forward(&self.conv.forward(x)?, ctx)?;
         if self.relu {
-            y.relu()
+            relu(&y)
         } else {
             Ok(y)
         }
@@ -184,13 +185,13 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward(x)?, ctx)?.relu()?;
+        let y = relu(&self.bn1.forward(&self.conv1.forward(x)?, ctx)?)?;
         let y = self.bn2.forward(&self.conv2.forward(&y)?, ctx)?;
         let short = match &self.downsample {
             Some((conv, bn)) => bn.forward(&conv.forward(x)?, ctx)?,
             None => x.clone(),
         };
-        (y + short)?.relu()
+        relu(&(y + short)?)
     }
 }
 
@@ -228,9 +229,7 @@ impl UpBlock {
     pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
         let up = upsample_bilinear2x(coarse)?;
         let y = self.bn.forward(&self.conv.forward(&Tensor::cat(&[&up, skip], 1)?)?, ctx)?;
-        let pos = y.relu()?;
-        let neg = (&y - &pos)?.broadcast_mul(&self.slope)?;
-        Ok(((pos + neg)?, up))
+        Ok((prelu(&y, &self.slope)?, up))
     }
 }
 

@@ -7,6 +7,12 @@ use crate::model::net::FEAT_DIM;
 use crate::prep::frame::PreparedFrame;
 use crate::register::diff::{align_t, ratio_weights_t, MatchPlan};
 use crate::register::ransac::{draw_subsets, RansacConfig};
+
+/// Training subsets drawn from `seed` (train.py: 10 of 80).
+pub fn seeded_subsets(cfg: &LossConfig, seed: u64) -> impl FnOnce(usize) -> Vec<Vec<usize>> {
+    let rc = RansacConfig { hypotheses: cfg.hypotheses, subset_size: cfg.subset, seed, refine: None };
+    move |n| draw_subsets(n, &rc)
+}
 use crate::render::loss::{depth_loss, rgb_loss};
 use crate::render::{points_to_ndc, render, transform_points, RenderConfig};
 use candle_core::{DType, Device, Result, Tensor};
@@ -95,14 +101,14 @@ fn render_loss(target: &View, source: &View, rt: &Tensor, inverse: bool, cfg: &L
 }
 
 /// The loss of one pair from its descriptors f0, f1 ([HW, 32] rows of the network output);
-/// `seed` draws the RANSAC subsets.
+/// `draw` gives the RANSAC subsets for the number of matches.
 pub fn pair_loss(
     f0: &Tensor,
     f1: &Tensor,
     v0: &PreparedFrame,
     v1: &PreparedFrame,
     cfg: &LossConfig,
-    seed: u64,
+    draw: impl FnOnce(usize) -> Vec<Vec<usize>>,
 ) -> Result<(Tensor, Terms)> {
     let (a, b) = (View::new(v0)?, View::new(v1)?);
     let valid = |f: &PreparedFrame| f.img_pts[0].iter().map(|q| q[2] != 0.0).collect::<Vec<_>>();
@@ -115,8 +121,7 @@ pub fn pair_loss(
         Tensor::from_vec(v, (idx.len(), 3), &Device::Cpu)
     };
     let (p, q) = (pick(v0, &m.idx0)?, pick(v1, &m.idx1)?);
-    let rc = RansacConfig { hypotheses: cfg.hypotheses, subset_size: cfg.subset, seed, refine: None };
-    let al = align_t(&p, &q, &w, &draw_subsets(m.weight.len(), &rc))?;
+    let al = align_t(&p, &q, &w, &draw(m.weight.len()))?;
     let rt = al.rt.to_dtype(DType::F32)?;
     // View 0 from view 1's points mapped back by the inverse; view 1 from view 0's by rt.
     let (rgb0, dep0) = render_loss(&a, &b, &rt, true, cfg)?;
