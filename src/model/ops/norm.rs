@@ -1,0 +1,470 @@
+//! Fused per-channel normalisation with analytic backward: BatchNorm2d with batch statistics
+//! per view group, and the geometric branch's InstanceNorm1d over all stacked points. candle's
+//! composed version (transpose, mean, sub, sqr, mean, div) makes several single-threaded
+//! passes, and its reductions over a non-last dim are slow (shared/spec/candle-notes.md).
+//!
+//! Both views of the data are [G, O, C, I]: statistics per (group g, channel c) over O x I
+//! values. BatchNorm [S, C, H, W] is G groups of O = S / G images with I = H W; the instance
+//! norm's [N, C] rows are G = 1, O = N, I = 1.
+
+use super::{fwd1, fwd2, slice, Kernel1, Kernel2, Real};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Elements per parallel task.
+const TASK_ELEMS: usize = 1 << 15;
+
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    g: usize,
+    o: usize,
+    c: usize,
+    i: usize,
+}
+
+impl Dims {
+    fn len(&self) -> usize {
+        self.g * self.o * self.c * self.i
+    }
+
+    /// Values per statistic.
+    fn count(&self) -> f64 {
+        (self.o * self.i) as f64
+    }
+
+    /// [C, I] slabs per parallel task.
+    fn slabs(&self) -> usize {
+        (TASK_ELEMS / (self.c * self.i)).max(1)
+    }
+
+    fn check(&self, shape: &Shape, what: &str) -> Result<()> {
+        if self.len() == 0 || shape.elem_count() != self.len() {
+            bail!("{what}: tensor {:?} is not [{}, {}, {}, {}]", shape.dims(), self.g, self.o, self.c, self.i);
+        }
+        Ok(())
+    }
+}
+
+/// Per (g, c): the sums over its O x I positions of f(g C + c)(u, v), in f64. f looks up the
+/// per-channel constants once per plane, outside the inner loop.
+fn channel_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
+    d: Dims,
+    u: &[T],
+    v: &[T],
+    f: impl Fn(usize) -> F + Sync,
+) -> Vec<[f64; 2]> {
+    let (slab, per) = (d.c * d.i, d.slabs());
+    let parts: Vec<Vec<[f64; 2]>> = u
+        .par_chunks(slab * per)
+        .zip(v.par_chunks(slab * per))
+        .enumerate()
+        .map(|(task, (ut, vt))| {
+            let mut acc = vec![[0f64; 2]; d.g * d.c];
+            for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
+                let gc0 = (task * per + j) / d.o * d.c;
+                let acc = &mut acc[gc0..gc0 + d.c];
+                if d.i == 1 {
+                    for (c, (a, (&x, &y))) in acc.iter_mut().zip(us.iter().zip(vs)).enumerate() {
+                        let r = f(gc0 + c)(x, y);
+                        a[0] += r[0];
+                        a[1] += r[1];
+                    }
+                    continue;
+                }
+                for (c, (a, (up, vp))) in acc.iter_mut().zip(us.chunks_exact(d.i).zip(vs.chunks_exact(d.i))).enumerate()
+                {
+                    let r = plane_sums(up, vp, f(gc0 + c));
+                    a[0] += r[0];
+                    a[1] += r[1];
+                }
+            }
+            acc
+        })
+        .collect();
+    let mut total = vec![[0f64; 2]; d.g * d.c];
+    for part in &parts {
+        for (t, p) in total.iter_mut().zip(part) {
+            t[0] += p[0];
+            t[1] += p[1];
+        }
+    }
+    total
+}
+
+/// The sums of f over one plane, in 8 independent lanes so that the loop vectorises.
+fn plane_sums<T: Real>(u: &[T], v: &[T], f: impl Fn(T, T) -> [f64; 2]) -> [f64; 2] {
+    let mut lanes = [[0f64; 8]; 2];
+    let (uc, vc) = (u.chunks_exact(8), v.chunks_exact(8));
+    let (ur, vr) = (uc.remainder(), vc.remainder());
+    for (a, b) in uc.zip(vc) {
+        for l in 0..8 {
+            let r = f(a[l], b[l]);
+            lanes[0][l] += r[0];
+            lanes[1][l] += r[1];
+        }
+    }
+    let mut s = [lanes[0].iter().sum::<f64>(), lanes[1].iter().sum::<f64>()];
+    for (&a, &b) in ur.iter().zip(vr) {
+        let r = f(a, b);
+        s[0] += r[0];
+        s[1] += r[1];
+    }
+    s
+}
+
+/// out = k0 u + k1 v + k2, with the coefficients k of the value's (g, c).
+fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> {
+    let k: Vec<[T; 3]> = k.iter().map(|k| k.map(T::from_f64)).collect();
+    let (slab, per) = (d.c * d.i, d.slabs());
+    let mut out = vec![T::zero(); d.len()];
+    out.par_chunks_mut(slab * per).zip(u.par_chunks(slab * per)).zip(v.par_chunks(slab * per)).enumerate().for_each(
+        |(task, ((ot, ut), vt))| {
+            let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
+            for (j, ((os, us), vs)) in slabs.enumerate() {
+                let gc0 = (task * per + j) / d.o * d.c;
+                let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
+                for (((op, up), vp), k) in planes.zip(&k[gc0..gc0 + d.c]) {
+                    for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
+                        *o = k[0] * a + k[1] * b + k[2];
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
+/// Mean and biased variance per (g, c): [2, G, C]. One pass of sums shifted by the plane's
+/// first value, which keeps E[x²] - E[x]² free of cancellation for data far from zero.
+struct Moments(Dims);
+
+impl Kernel1 for Moments {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let d = self.0;
+        d.check(shape, "channel moments")?;
+        let shift: Vec<f64> =
+            (0..d.g * d.c).map(|gc| WithDType::to_f64(x[(gc / d.c * d.o * d.c + gc % d.c) * d.i])).collect();
+        let sums = channel_sums(d, x, x, |gc| {
+            let k = shift[gc];
+            move |a: T, _| {
+                let t = WithDType::to_f64(a) - k;
+                [t, t * t]
+            }
+        });
+        let n = d.count();
+        let mean = sums.iter().zip(&shift).map(|(s, k)| T::from_f64(k + s[0] / n));
+        let var = sums.iter().map(|s| T::from_f64((s[1] / n - (s[0] / n).powi(2)).max(0.0)));
+        Ok((mean.chain(var).collect(), Shape::from((2, d.g, d.c))))
+    }
+}
+
+impl candle_core::CustomOp1 for Moments {
+    fn name(&self) -> &'static str {
+        "channel_moments"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+/// The backward sums per (g, c) on (dy, x): [sum dy, sum dy (x - mean)] as [2, G, C].
+struct GradSums {
+    d: Dims,
+    mean: Arc<Vec<f64>>,
+}
+
+impl Kernel2 for GradSums {
+    fn run<T: Real>(&self, dy: &[T], sdy: &Shape, x: &[T], sx: &Shape) -> Result<(Vec<T>, Shape)> {
+        self.d.check(sdy, "channel norm backward")?;
+        self.d.check(sx, "channel norm backward")?;
+        let sums = channel_sums(self.d, dy, x, |gc| {
+            let m = self.mean[gc];
+            move |g: T, v: T| {
+                let g = WithDType::to_f64(g);
+                [g, g * (WithDType::to_f64(v) - m)]
+            }
+        });
+        let out = sums.iter().map(|s| s[0]).chain(sums.iter().map(|s| s[1])).map(T::from_f64).collect();
+        Ok((out, Shape::from((2, self.d.g, self.d.c))))
+    }
+}
+
+impl candle_core::CustomOp2 for GradSums {
+    fn name(&self) -> &'static str {
+        "channel_norm_grad_sums"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+}
+
+/// `channel_affine` as an op on (u, v), for the backward pass's dx.
+struct Affine {
+    d: Dims,
+    k: Vec<[f64; 3]>,
+}
+
+impl Kernel2 for Affine {
+    fn run<T: Real>(&self, u: &[T], su: &Shape, v: &[T], sv: &Shape) -> Result<(Vec<T>, Shape)> {
+        self.d.check(sv, "channel affine")?;
+        Ok((channel_affine(self.d, u, v, &self.k), su.clone()))
+    }
+}
+
+impl candle_core::CustomOp2 for Affine {
+    fn name(&self) -> &'static str {
+        "channel_affine"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+}
+
+/// y = (x - mean) / sqrt(var + eps) weight + bias on (x, weight [C], bias [C]), the
+/// statistics given (from [`Moments`], as mean then var per (g, c)).
+struct Normalise {
+    d: Dims,
+    eps: f64,
+    stats: Arc<Vec<f64>>,
+}
+
+impl Normalise {
+    fn mean(&self) -> &[f64] {
+        &self.stats[..self.stats.len() / 2]
+    }
+
+    fn inv_std(&self) -> Vec<f64> {
+        self.stats[self.stats.len() / 2..].iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect()
+    }
+
+    fn run<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T]) -> Result<(Vec<T>, Shape)> {
+        self.d.check(sx, "channel norm")?;
+        if w.len() != self.d.c || b.len() != self.d.c {
+            bail!("channel norm: weight/bias of {}/{} for {} channels", w.len(), b.len(), self.d.c);
+        }
+        let (mean, inv) = (self.mean(), self.inv_std());
+        let k: Vec<[f64; 3]> = (0..self.d.g * self.d.c)
+            .map(|gc| {
+                let scale = WithDType::to_f64(w[gc % self.d.c]) * inv[gc];
+                [scale, 0.0, WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
+            })
+            .collect();
+        Ok((channel_affine(self.d, x, x, &k), sx.clone()))
+    }
+}
+
+impl CustomOp3 for Normalise {
+    fn name(&self) -> &'static str {
+        "channel_norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        match (s1, s2, s3) {
+            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => self
+                .run(slice::<f32>(s1, l1)?, l1.shape(), slice(s2, l2)?, slice(s3, l3)?)
+                .map(|(v, sh)| (CpuStorage::F32(v), sh)),
+            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => self
+                .run(slice::<f64>(s1, l1)?, l1.shape(), slice(s2, l2)?, slice(s3, l3)?)
+                .map(|(v, sh)| (CpuStorage::F64(v), sh)),
+            _ => bail!("channel norm: x, weight and bias must all be f32 or all f64"),
+        }
+    }
+
+    /// With xhat = (x - m) inv: dx = w inv (dy - S0 / n) - w inv³ (x - m) S1 / n, where
+    /// S0 = sum dy and S1 = sum dy (x - m); dweight = sum_g inv S1, dbias = sum_g S0.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (d, dtype) = (self.d, x.dtype());
+        let dy = dy.contiguous()?;
+        let mean = Arc::new(self.mean().to_vec());
+        let sums: Vec<f64> = dy
+            .apply_op2_no_bwd(x, &GradSums { d, mean: mean.clone() })?
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1()?;
+        let (s0, s1) = sums.split_at(d.g * d.c);
+        let wv: Vec<f64> = w.to_dtype(DType::F64)?.to_vec1()?;
+        let (inv, n) = (self.inv_std(), d.count());
+        let k: Vec<[f64; 3]> = (0..d.g * d.c)
+            .map(|gc| {
+                let a = wv[gc % d.c] * inv[gc];
+                let bx = -a * inv[gc] * inv[gc] * s1[gc] / n;
+                [a, bx, -a * s0[gc] / n - bx * mean[gc]]
+            })
+            .collect();
+        let dx = dy.apply_op2_no_bwd(x, &Affine { d, k })?;
+        let per_channel = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
+            let v: Vec<f64> = (0..d.c).map(|c| (0..d.g).map(|g| f(g * d.c + c)).sum()).collect();
+            Tensor::new(v, x.device())?.to_dtype(dtype)
+        };
+        let dw = per_channel(&|gc| inv[gc] * s1[gc])?;
+        let db = per_channel(&|gc| s0[gc])?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// Statistics, then the normalisation op holding them.
+fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64) -> Result<(Tensor, Tensor)> {
+    let x = x.contiguous()?;
+    let stats = x.apply_op1_no_bwd(&Moments(d))?;
+    let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?) };
+    Ok((x.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?, stats))
+}
+
+/// Per-channel normalisation of x [N, C] over all N rows (biased variance, no affine): the
+/// reference's InstanceNorm1d applied to the stacked point batch.
+pub fn instance_norm_rows(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let (n, c) = x.dims2()?;
+    let (ones, zeros) = (Tensor::ones(c, x.dtype(), x.device())?, Tensor::zeros(c, x.dtype(), x.device())?);
+    Ok(normalise(x, &ones, &zeros, Dims { g: 1, o: n, c, i: 1 }, eps)?.0)
+}
+
+/// BatchNorm2d of x [S, C, H, W] with batch statistics taken separately for each of `groups`
+/// consecutive groups of S / groups images, then weight [C] and bias [C]. Returns y and the
+/// statistics used, mean and biased variance, each [groups, C] (no gradient).
+pub fn batch_norm_train(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    groups: usize,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (s, c, h, w) = x.dims4()?;
+    if groups == 0 || s % groups != 0 {
+        bail!("batch_norm_train: {s} images do not split into {groups} groups");
+    }
+    let (y, stats) = normalise(x, weight, bias, Dims { g: groups, o: s / groups, c, i: h * w }, eps)?;
+    Ok((y, stats.get(0)?, stats.get(1)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ops::conv::tests::{rel, vjp};
+    use crate::model::ops::gradcheck::{check, uniform};
+    use candle_core::D;
+
+    /// The composed candle formula the fused op replaces (model/visual.rs before it).
+    fn bn_composed(x: &Tensor, w: &Tensor, b: &Tensor, g: usize, eps: f64) -> Result<[Tensor; 3]> {
+        let (s, c, h, wd) = x.dims4()?;
+        let xg = x.reshape((g, s / g, c, h * wd))?.transpose(1, 2)?.contiguous()?.reshape((g, c, ()))?;
+        let mu = xg.mean_keepdim(D::Minus1)?;
+        let xc = xg.broadcast_sub(&mu)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let y = xc.broadcast_div(&(&var + eps)?.sqrt()?)?;
+        let y = y.broadcast_mul(&w.reshape((1, c, 1))?)?.broadcast_add(&b.reshape((1, c, 1))?)?;
+        let y = y.reshape((g, c, s / g, h * wd))?.transpose(1, 2)?.contiguous()?.reshape((s, c, h, wd))?;
+        Ok([y, mu.squeeze(2)?, var.squeeze(2)?])
+    }
+
+    /// The composed formula of model/kpconv.rs.
+    fn in_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
+        let xt = x.t()?.contiguous()?;
+        let mu = xt.mean_keepdim(D::Minus1)?;
+        let xc = xt.broadcast_sub(&mu)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + eps)?.sqrt()?)?.t()?.contiguous()
+    }
+
+    #[test]
+    fn batch_norm_gradients_match_finite_differences() {
+        for (i, &(shape, groups)) in [([4, 3, 5, 6], 2), ([3, 2, 3, 5], 1), ([6, 4, 1, 1], 3)].iter().enumerate() {
+            let x = uniform(&shape, -1.0, 2.0, 70 + i as u64);
+            let w = uniform(&[shape[1]], 0.5, 1.5, 80 + i as u64);
+            let b = uniform(&[shape[1]], -0.5, 0.5, 90 + i as u64);
+            check(&[x, w, b], |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5)?.0), 25, 1e-6);
+        }
+    }
+
+    #[test]
+    fn instance_norm_gradients_match_finite_differences() {
+        for (i, shape) in [[7, 5], [40, 3], [3, 1]].iter().enumerate() {
+            let x = uniform(shape, -1.0, 2.0, 100 + i as u64);
+            check(&[x], |t| instance_norm_rows(&t[0], 1e-5), 25, 1e-6);
+        }
+    }
+
+    /// Large enough that parallel tasks span several groups and a task boundary falls inside a
+    /// group: forward, statistics and every gradient against the composed candle ops.
+    #[test]
+    fn batch_norm_agrees_with_the_composed_candle_ops() {
+        let (shape, groups) = ([4, 8, 32, 40], 2);
+        let x = uniform(&shape, -1.0, 3.0, 110);
+        let w = uniform(&[8], 0.5, 1.5, 111);
+        let b = uniform(&[8], -0.5, 0.5, 112);
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
+            let inputs: Vec<Tensor> = [&x, &w, &b].iter().map(|t| t.to_dtype(dtype).unwrap()).collect();
+            let (_, mean, var) = batch_norm_train(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5).unwrap();
+            let [_, mean_c, var_c] = bn_composed(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5).unwrap();
+            let ours = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5)?.0));
+            let comp = vjp(&inputs, |t| Ok(bn_composed(&t[0], &t[1], &t[2], groups, 1e-5)?[0].clone()));
+            let e = rel(&[&ours[..], &[mean, var]].concat(), &[&comp[..], &[mean_c, var_c]].concat());
+            eprintln!(
+                "batch norm {dtype:?}: rel err y {:.1e} dx {:.1e} dw {:.1e} db {:.1e} mean {:.1e} var {:.1e}",
+                e[0], e[1], e[2], e[3], e[4], e[5]
+            );
+            assert!(e.iter().all(|&e| e < tol), "{dtype:?}: {e:?}");
+        }
+    }
+
+    #[test]
+    fn instance_norm_agrees_with_the_composed_candle_ops() {
+        let x = uniform(&[5000, 16], -1.0, 3.0, 120);
+        for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
+            let x = x.to_dtype(dtype).unwrap();
+            let e = rel(
+                &vjp(std::slice::from_ref(&x), |t| instance_norm_rows(&t[0], 1e-5)),
+                &vjp(&[x], |t| in_composed(&t[0], 1e-5)),
+            );
+            eprintln!("instance norm {dtype:?}: rel err y {:.1e} dx {:.1e}", e[0], e[1]);
+            assert!(e.iter().all(|&e| e < tol), "{dtype:?}: {e:?}");
+        }
+    }
+
+    /// f32 data far from zero: the shifted sums keep the variance exact to f32 rounding,
+    /// where a plain E[x²] - E[x]² in f32 would lose it entirely.
+    #[test]
+    fn statistics_of_offset_data_match_a_two_pass_f64_computation() {
+        let x = (uniform(&[3000, 2], -1.0, 1.0, 130) + 1e4).unwrap().to_dtype(DType::F32).unwrap();
+        let (_, mean, var) = batch_norm_train(
+            &x.reshape((3000, 2, 1, 1)).unwrap(),
+            &Tensor::ones(2, DType::F32, x.device()).unwrap(),
+            &Tensor::zeros(2, DType::F32, x.device()).unwrap(),
+            1,
+            1e-5,
+        )
+        .unwrap();
+        let xv: Vec<Vec<f32>> = x.to_vec2().unwrap();
+        let (mean, var): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (mean.to_vec2().unwrap(), var.to_vec2().unwrap());
+        for c in 0..2 {
+            let m = xv.iter().map(|r| r[c] as f64).sum::<f64>() / 3000.0;
+            let v = xv.iter().map(|r| (r[c] as f64 - m).powi(2)).sum::<f64>() / 3000.0;
+            assert!((mean[0][c] as f64 - m).abs() < 1e-3, "mean {} vs {m}", mean[0][c]);
+            assert!((var[0][c] as f64 / v - 1.0).abs() < 1e-6, "var {} vs {v}", var[0][c]);
+        }
+    }
+
+    #[test]
+    fn batch_norm_rejects_groups_that_do_not_divide_the_batch() {
+        let x = uniform(&[3, 2, 2, 2], -1.0, 1.0, 140);
+        let (w, b) = (uniform(&[2], 0.5, 1.5, 141), uniform(&[2], -0.5, 0.5, 142));
+        assert!(batch_norm_train(&x, &w, &b, 2, 1e-5).is_err());
+        assert!(batch_norm_train(&x, &w, &b, 0, 1e-5).is_err());
+        assert!(batch_norm_train(&x, &uniform(&[3], 0.5, 1.5, 143), &b, 1, 1e-5).is_err());
+    }
+}
