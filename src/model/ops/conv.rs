@@ -378,9 +378,8 @@ const LAYERS: [(usize, usize, usize, usize, usize, usize); 15] = [
     (256, 128, 1, 1, 64, 1), // fusion up0
 ];
 
-/// Median seconds of `reps` runs of `f`, after one warm-up run.
+/// Median seconds of `reps` runs of `f`.
 fn time(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    f()?;
     let mut t: Vec<f64> = (0..reps)
         .map(|_| {
             let t0 = Instant::now();
@@ -393,7 +392,8 @@ fn time(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 
 /// One layer at one batch size, f32: seconds for forward and forward + backward (loss
 /// sum(y c) for a fixed random c) of this op and of candle's conv2d, and the largest
-/// relative difference between the two in y, dX and dW.
+/// relative difference between the two in y, dX and dW. The agreement pass warms both up;
+/// candle's op is timed once, being the slow baseline (a minute per training step).
 fn bench_layer(l: (usize, usize, usize, usize, usize, usize), b: usize, reps: usize) -> Result<([f64; 4], f64)> {
     let (ci, co, k, s, n, _) = l;
     let dev = Device::Cpu;
@@ -415,7 +415,9 @@ fn bench_layer(l: (usize, usize, usize, usize, usize, usize), b: usize, reps: us
         diff = diff.max((a - z)?.abs()?.max_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? / scale);
     }
     let mut t = [0f64; 4];
-    for (i, f) in [&ours as &dyn Fn(&Tensor, &Tensor) -> Result<Tensor>, &stock].into_iter().enumerate() {
+    for (i, (f, reps)) in
+        [(&ours as &dyn Fn(&Tensor, &Tensor) -> Result<Tensor>, reps), (&stock, 1)].into_iter().enumerate()
+    {
         t[2 * i] = time(reps, || f(&x, &w).map(drop))?;
         t[2 * i + 1] = time(reps, || grads(f).map(drop))?;
     }
@@ -435,7 +437,8 @@ pub fn bench_conv() -> String {
 fn bench(layers: &[(usize, usize, usize, usize, usize, usize)], batches: &[usize], reps: usize) -> Result<String> {
     use std::fmt::Write;
     let mut out = format!(
-        "conv2d f32, {} threads; GFLOP/s (ms): ours fwd | candle fwd | ours fwd+bwd | candle fwd+bwd | max rel diff\n",
+        "conv2d f32, {} threads, ours median of {reps} runs, candle 1 run; GFLOP/s (ms): \
+         ours fwd | candle fwd | ours fwd+bwd | candle fwd+bwd | max rel diff\n",
         rayon::current_num_threads()
     );
     for &b in batches {
