@@ -4,7 +4,7 @@
 use super::batch::{Level, Table};
 use super::ops::gather::{gather_max, gather_rows, KpAggregate};
 use super::params::KERNEL_POINTS;
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -17,11 +17,7 @@ const IN_EPS: f64 = 1e-5;
 /// The reference's "batch norm" of point features: InstanceNorm1d over all rows of the
 /// stacked batch, per channel (biased variance, no affine).
 pub fn instance_norm(x: &Tensor) -> Result<Tensor> {
-    let xt = x.t()?.contiguous()?;
-    let mu = xt.mean_keepdim(D::Minus1)?;
-    let xc = xt.broadcast_sub(&mu)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    xc.broadcast_div(&(var + IN_EPS)?.sqrt()?)?.t()?.contiguous()
+    super::ops::norm::instance_norm_rows(x, IN_EPS)
 }
 
 pub fn leaky(x: &Tensor) -> Result<Tensor> {

@@ -2,8 +2,9 @@
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
 use super::ops::act::{prelu, relu};
+use super::ops::norm::batch_norm_train;
 use super::{BnMode, Ctx};
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// 2-D convolution weights (+ optional bias), PyTorch layout [out, in, kh, kw].
@@ -94,26 +95,19 @@ impl BatchNorm {
             }
             BnMode::Batch => {
                 let g = ctx.views_per_pair;
-                // [g, C, S/g * H * W]: one row of statistics per (view, channel).
-                let xg = x.reshape((g, s / g, c, h * w))?.transpose(1, 2)?.contiguous()?.reshape((g, c, ()))?;
-                let mu = xg.mean_keepdim(D::Minus1)?;
-                let xc = xg.broadcast_sub(&mu)?;
-                let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-                let y = xc.broadcast_div(&(var.clone() + BN_EPS)?.sqrt()?)?;
-                let y =
-                    y.broadcast_mul(&self.weight.reshape((1, c, 1))?)?.broadcast_add(&self.bias.reshape((1, c, 1))?)?;
+                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, g, BN_EPS)?;
                 if ctx.training {
                     self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
                 }
-                y.reshape((g, c, s / g, h * w))?.transpose(1, 2)?.contiguous()?.reshape((s, c, h, w))
+                Ok(y)
             }
         }
     }
 
     /// Running statistics after each view group in turn (momentum 0.1, unbiased variance).
     fn queue_running_update(&self, mu: &Tensor, var: &Tensor, n: f64, ctx: &Ctx) -> Result<()> {
-        let mu: Vec<Vec<f32>> = mu.squeeze(2)?.to_dtype(DType::F32)?.to_vec2()?;
-        let var: Vec<Vec<f32>> = var.squeeze(2)?.to_dtype(DType::F32)?.to_vec2()?;
+        let mu: Vec<Vec<f32>> = mu.to_dtype(DType::F32)?.to_vec2()?;
+        let var: Vec<Vec<f32>> = var.to_dtype(DType::F32)?.to_vec2()?;
         let mut m: Vec<f32> = self.mean.to_dtype(DType::F32)?.to_vec1()?;
         let mut v: Vec<f32> = self.var.to_dtype(DType::F32)?.to_vec1()?;
         let unbias = (n / (n - 1.0).max(1.0)) as f32;

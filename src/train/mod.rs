@@ -149,8 +149,8 @@ impl Trainer<'_> {
         for b in 0..n {
             let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
             let (f0, f1) = (f.get(b).map_err(|e| candle(e, &what()))?, f.get(n + b).map_err(|e| candle(e, &what()))?);
-            let (l, t) =
-                pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, seeded_subsets(&self.cfg.loss, pair_seed)).map_err(|e| candle(e, &what()))?;
+            let (l, t) = pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, seeded_subsets(&self.cfg.loss, pair_seed))
+                .map_err(|e| candle(e, &what()))?;
             if !t.total.is_finite() {
                 return Err(Error::Invalid(format!(
                     "non-finite loss at step {step} in pair {} ({t:?}); stopping (nothing is skipped)",

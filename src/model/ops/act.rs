@@ -51,7 +51,12 @@ mod tests {
         assert_eq!(g.get(&a).unwrap().to_vec1::<f64>().unwrap(), vec![-2.0]);
         // Away from 0, against finite differences.
         let x = uniform(&[40], 0.1, 1.0, 4);
-        let signs = Tensor::from_vec((0..40).map(|i| if i % 2 == 0 { 1.0 } else { -1.0 }).collect::<Vec<f64>>(), 40, &Device::Cpu).unwrap();
+        let signs = Tensor::from_vec(
+            (0..40).map(|i| if i % 2 == 0 { 1.0 } else { -1.0 }).collect::<Vec<f64>>(),
+            40,
+            &Device::Cpu,
+        )
+        .unwrap();
         let x = (x * signs).unwrap();
         check(&[x.clone()], |t| leaky_relu(&t[0], 0.1), 20, 1e-6);
         check(&[x, Tensor::new(&[0.3f64], &Device::Cpu).unwrap()], |t| prelu(&t[0], &t[1]), 20, 1e-6);

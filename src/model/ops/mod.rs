@@ -59,6 +59,6 @@ pub(crate) fn fwd2<K: Kernel2>(
 pub mod act;
 pub mod conv;
 pub mod gather;
-pub mod norm;
 #[cfg(test)]
 pub(crate) mod gradcheck;
+pub mod norm;
