@@ -16,6 +16,8 @@ pub enum Which {
     Corr,
     /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
     Features,
+    /// One training step, batch 8 pairs of 128x128 views, forward and backward.
+    Train,
 }
 
 pub fn run(which: Which, frames: usize) -> Result<String> {
@@ -28,6 +30,7 @@ pub fn run(which: Which, frames: usize) -> Result<String> {
             crate::register::correspondences::bench_correspondences(16384)
         )),
         Which::Features => crate::model::infer::bench_features(frames.clamp(1, 20)),
+        Which::Train => crate::train::bench_step(2, frames.clamp(1, 5)),
     }
 }
 

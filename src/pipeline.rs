@@ -202,8 +202,11 @@ pub fn run_config(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Every built stage on freshly synthesised data, printing what each produced: synth,
-/// ingest, pairs, prepare, eval of the classical methods, report.
+/// Training steps in the demo (each a batch of 2 pairs at 128x128).
+const DEMO_STEPS: u64 = 2;
+
+/// Every stage on freshly synthesised data, printing what each produced: synth, ingest,
+/// pairs, prepare, a short training run, eval of the classical methods and the network, report.
 pub fn demo(out: &Path, seed: u64) -> Result<()> {
     let data = out.join("data");
     let work = out.join("work");
@@ -216,9 +219,21 @@ pub fn demo(out: &Path, seed: u64) -> Result<()> {
     println!("{}", describe_pairs(&p, &work));
     let s = crate::prep::run::run(&data, &work, &PrepareOptions::default())?;
     println!("{}", describe_prepare(&s, &work));
+    // A short training run: enough to exercise the whole loop, far from a trained model.
+    let run = out.join("run");
+    let tc =
+        crate::train::TrainConfig { batch: 2, max_steps: Some(DEMO_STEPS), val_pairs: Some(2), ..Default::default() };
+    println!("{}", describe_train(&crate::train::train(&work, &run, &tc, true)?));
     let mut evals = Vec::new();
-    for method in [Method::Identity, Method::Icp, Method::IcpPlane, Method::Fpfh, Method::Gt] {
-        let rows = crate::eval::run::evaluate(&work, &EvalOptions { method, ..EvalOptions::default() })?;
+    let learned = EvalOptions {
+        method: Method::Pointmbf,
+        checkpoint: Some(run.join("last.safetensors")),
+        ..EvalOptions::default()
+    };
+    for method in [Method::Identity, Method::Icp, Method::IcpPlane, Method::Fpfh, Method::Gt, Method::Pointmbf] {
+        let opts =
+            if method == Method::Pointmbf { learned.clone() } else { EvalOptions { method, ..EvalOptions::default() } };
+        let rows = crate::eval::run::evaluate(&work, &opts)?;
         let path = out.join(format!("eval-{}.parquet", method.name()));
         crate::eval::run::write_rows(&path, &rows)?;
         println!("{}", describe_eval(&rows, &path));
@@ -231,7 +246,10 @@ pub fn demo(out: &Path, seed: u64) -> Result<()> {
     crate::report::cdf::cdf_from_evals(&evals, &cdf_path)?;
     println!("report: Table 1 -> {}, error CDFs -> {}\n", table_path.display(), cdf_path.display());
     print!("{table}");
-    println!("\ndemo: stage not built yet in this version: train (the network)");
+    println!(
+        "\ndemo: the pointmbf row is a {DEMO_STEPS}-step model; train for real with `mbf-pipe train --work {} --out RUN`",
+        work.display()
+    );
     Ok(())
 }
 

@@ -24,15 +24,30 @@ const BN_CANCELLED: [&str; 6] = [
     "fuse_p2i_up_0.1.0.bias",
 ];
 
+/// The recorded files and the reference-weighted network on the train48 batch, in `dtype`.
+struct Case {
+    io: TensorFile,
+    tr: TensorFile,
+    grads: TensorFile,
+    batch: mbf_pipe::model::batch::NetBatch,
+    params: std::sync::Arc<Params>,
+    net: PointMbf,
+}
+
+fn case(dtype: DType) -> Option<Case> {
+    let (io, tr, grads) = (open("mini48_io")?, open("train48_io")?, open("train48_grads")?);
+    let weights = mbf_pipe::shared::shared_path("golden/pointmbf_weights.safetensors")?;
+    let mut batch = from_golden(&io, &tr).unwrap();
+    batch.rgb = batch.rgb.to_dtype(dtype).unwrap();
+    batch.depth = batch.depth.to_dtype(dtype).unwrap();
+    let params = Params::from_file(&weights).unwrap();
+    let net = PointMbf::new(&NetConfig::default(), &params.var_builder(dtype)).unwrap();
+    Some(Case { io, tr, grads, batch, params, net })
+}
+
 #[test]
 fn train48_network_gradients_and_running_stats_match() {
-    let (Some(io), Some(tr), Some(grads)) = (open("mini48_io"), open("train48_io"), open("train48_grads")) else {
-        return;
-    };
-    let weights = mbf_pipe::shared::shared_path("golden/pointmbf_weights.safetensors").unwrap();
-    let batch = from_golden(&io, &tr).unwrap();
-    let params = Params::from_file(&weights).unwrap();
-    let net = PointMbf::new(&NetConfig::default(), &params.var_builder(DType::F32)).unwrap();
+    let Some(Case { tr, grads, batch, params, net, .. }) = case(DType::F32) else { return };
     let ctx = Ctx::training();
     let f = net.forward(&batch, &ctx).unwrap();
     // Forward: the train-mode features.
@@ -136,13 +151,7 @@ fn golden_view(io: &TensorFile, v: usize) -> mbf_pipe::prep::frame::PreparedFram
 fn train48_whole_step_losses_gradients_and_update_match() {
     use mbf_pipe::train::adam::{Adam, AdamConfig};
     use mbf_pipe::train::step::{pair_loss, LossConfig};
-    let (Some(io), Some(tr), Some(grads)) = (open("mini48_io"), open("train48_io"), open("train48_grads")) else {
-        return;
-    };
-    let weights = mbf_pipe::shared::shared_path("golden/pointmbf_weights.safetensors").unwrap();
-    let batch = from_golden(&io, &tr).unwrap();
-    let params = Params::from_file(&weights).unwrap();
-    let net = PointMbf::new(&NetConfig::default(), &params.var_builder(DType::F32)).unwrap();
+    let Some(Case { io, tr, grads, batch, params, net }) = case(DType::F32) else { return };
     let f = net.forward(&batch, &Ctx::training()).unwrap();
     let sub = tr.i64("train.align.subsets").unwrap();
     let subsets: Vec<Vec<usize>> = sub.data.chunks(80).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
@@ -213,15 +222,7 @@ fn train48_whole_step_losses_gradients_and_update_match() {
 /// differences in f64 on the tensor that differs most from the reference's recording.
 #[test]
 fn train48_gradient_is_the_derivative_of_the_forward() {
-    let (Some(io), Some(tr), Some(grads)) = (open("mini48_io"), open("train48_io"), open("train48_grads")) else {
-        return;
-    };
-    let weights = mbf_pipe::shared::shared_path("golden/pointmbf_weights.safetensors").unwrap();
-    let mut batch = from_golden(&io, &tr).unwrap();
-    batch.rgb = batch.rgb.to_dtype(DType::F64).unwrap();
-    batch.depth = batch.depth.to_dtype(DType::F64).unwrap();
-    let params = Params::from_file(&weights).unwrap();
-    let net = PointMbf::new(&NetConfig::default(), &params.var_builder(DType::F64)).unwrap();
+    let Some(Case { grads, batch, params, net, .. }) = case(DType::F64) else { return };
     let cot: Vec<f64> =
         [0, 1].iter().flat_map(|v| grads.f64(&format!("dloss.final.pcs_F_{v}")).unwrap().data).collect();
     let cot = Tensor::from_vec(cot, (2, 2304, 32), &candle_core::Device::Cpu).unwrap();

@@ -27,12 +27,14 @@ pub struct Ctx {
     /// Views per pair: BatchNorm batch statistics are taken per view group.
     pub views_per_pair: usize,
     record: Option<RefCell<BTreeMap<String, Tensor>>>,
+    /// When profiling: the time each named intermediate became ready (ops are eager).
+    times: Option<RefCell<Vec<(String, std::time::Instant)>>>,
     pub bn_updates: RefCell<Vec<(String, Tensor)>>,
 }
 
 impl Ctx {
     pub fn inference(bn: BnMode) -> Self {
-        Ctx { bn, training: false, views_per_pair: 2, record: None, bn_updates: RefCell::new(Vec::new()) }
+        Ctx { bn, training: false, views_per_pair: 2, record: None, times: None, bn_updates: RefCell::new(Vec::new()) }
     }
 
     pub fn training() -> Self {
@@ -44,7 +46,23 @@ impl Ctx {
         Ctx { record: Some(RefCell::new(BTreeMap::new())), ..Ctx::inference(bn) }
     }
 
+    /// Inference that notes when each stage ends (`bench features`).
+    pub fn profiling(bn: BnMode) -> Self {
+        let start = vec![("start".to_string(), std::time::Instant::now())];
+        Ctx { times: Some(RefCell::new(start)), ..Ctx::inference(bn) }
+    }
+
+    /// Milliseconds from the previous named intermediate to each one, in forward order.
+    pub fn stage_ms(&self) -> Vec<(String, f64)> {
+        let Some(t) = &self.times else { return Vec::new() };
+        let t = t.borrow();
+        t.windows(2).map(|w| (w[1].0.clone(), (w[1].1 - w[0].1).as_secs_f64() * 1e3)).collect()
+    }
+
     pub fn record(&self, name: &str, t: &Tensor) {
+        if let Some(times) = &self.times {
+            times.borrow_mut().push((name.to_string(), std::time::Instant::now()));
+        }
         if let Some(r) = &self.record {
             r.borrow_mut().insert(name.to_string(), t.clone());
         }

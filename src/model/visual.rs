@@ -2,6 +2,7 @@
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
 use super::ops::act::{prelu, relu};
+use super::ops::bilinear::upsample_bilinear2x;
 use super::ops::norm::batch_norm_train;
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
@@ -225,30 +226,4 @@ impl UpBlock {
         let y = self.bn.forward(&self.conv.forward(&Tensor::cat(&[&up, skip], 1)?)?, ctx)?;
         Ok((prelu(&y, &self.slope)?, up))
     }
-}
-
-/// The [2n, n] interpolation matrix of bilinear x2 with align_corners=True: output i samples
-/// input position i (n - 1) / (2n - 1).
-fn interp_matrix(n: usize, dtype: DType) -> Result<Tensor> {
-    let m = 2 * n;
-    let mut a = vec![0f64; m * n];
-    for i in 0..m {
-        let src = if m > 1 { i as f64 * (n - 1) as f64 / (m - 1) as f64 } else { 0.0 };
-        let i0 = (src.floor() as usize).min(n - 1);
-        let i1 = (i0 + 1).min(n - 1);
-        let l = src - i0 as f64;
-        a[i * n + i0] += 1.0 - l;
-        a[i * n + i1] += l;
-    }
-    Tensor::from_vec(a, (m, n), &Device::Cpu)?.to_dtype(dtype)
-}
-
-/// Bilinear x2 up-sampling with align_corners=True as two interpolation matrix products
-/// (separable and linear, so candle differentiates it; its own bilinear has no backward).
-pub fn upsample_bilinear2x(x: &Tensor) -> Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    let aw = interp_matrix(w, x.dtype())?.t()?;
-    let ah = interp_matrix(h, x.dtype())?;
-    let y = x.broadcast_matmul(&aw)?;
-    ah.broadcast_left(y.dims()[..2].to_vec())?.matmul(&y.contiguous()?)
 }

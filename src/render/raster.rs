@@ -32,6 +32,13 @@ impl Raster {
     }
 
     /// 1 where a pixel has at least one point, [H * W].
+    /// Every slot empty.
+    pub fn empty(cfg: &RenderConfig, n_points: usize) -> Raster {
+        let (h, w, k) = (cfg.height, cfg.width, cfg.points_per_pixel);
+        let n = h * w * k;
+        Raster { height: h, width: w, k, n_points, idx: vec![-1; n], zbuf: vec![-1.0; n], dist: vec![-1.0; n] }
+    }
+
     pub fn cover(&self) -> Vec<bool> {
         (0..self.height * self.width).map(|pix| self.k > 0 && self.idx[pix * self.k] >= 0).collect()
     }
@@ -91,15 +98,7 @@ fn group<T: Copy + Default>(keyed: &[(usize, T)], buckets: usize) -> (Vec<usize>
 /// in 32 bits (at most 2³² points).
 pub fn rasterize(points: &[[f32; 3]], cfg: &RenderConfig) -> Raster {
     let (h, w, k) = (cfg.height, cfg.width, cfg.points_per_pixel);
-    let mut raster = Raster {
-        height: h,
-        width: w,
-        k,
-        n_points: points.len(),
-        idx: vec![-1; h * w * k],
-        zbuf: vec![-1.0; h * w * k],
-        dist: vec![-1.0; h * w * k],
-    };
+    let mut raster = Raster::empty(cfg, points.len());
     if h * w * k == 0 {
         return raster;
     }
@@ -167,15 +166,7 @@ mod tests {
     fn brute_force(points: &[[f32; 3]], cfg: &RenderConfig) -> Raster {
         let (h, w, k) = (cfg.height, cfg.width, cfg.points_per_pixel);
         let r = cfg.radius_ndc() as f32;
-        let mut out = Raster {
-            height: h,
-            width: w,
-            k,
-            n_points: points.len(),
-            idx: vec![-1; h * w * k],
-            zbuf: vec![-1.0; h * w * k],
-            dist: vec![-1.0; h * w * k],
-        };
+        let mut out = Raster::empty(cfg, points.len());
         for i in 0..h {
             for j in 0..w {
                 let (xc, yc) = (pixel_centre::<f32>(j, w), pixel_centre::<f32>(i, h));

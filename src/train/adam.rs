@@ -42,8 +42,10 @@ impl Adam {
         let (bc1, bc2) = (1.0 - c.beta1.powi(self.step as i32), 1.0 - c.beta2.powi(self.step as i32));
         for (name, var) in params {
             let Some(g) = grads.get(var) else { continue };
-            let p = var.as_tensor();
-            let g = (g + (p * c.weight_decay)?)?;
+            // Moments hold values, not graphs: without detaching, each step's moments would
+            // keep every earlier step's backward graph alive.
+            let p = var.as_tensor().detach();
+            let g = (g.detach() + (&p * c.weight_decay)?)?;
             let m = match self.m.get(name) {
                 Some(m) => ((m * c.beta1)? + (&g * (1.0 - c.beta1))?)?,
                 None => (&g * (1.0 - c.beta1))?,
@@ -53,7 +55,7 @@ impl Adam {
                 None => (g.sqr()? * (1.0 - c.beta2))?,
             };
             let denom = ((v.sqrt()? / bc2.sqrt())? + c.eps)?;
-            let next = (p - ((&m / denom)? * (c.lr / bc1))?)?;
+            let next = (&p - ((&m / denom)? * (c.lr / bc1))?)?;
             var.set(&next)?;
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);

@@ -136,35 +136,10 @@ impl Trainer<'_> {
         Ok((v0, v1))
     }
 
-    /// The batch-mean loss (a graph to differentiate when `ctx` trains) and its terms.
     fn loss(&self, pairs: &[PairRecord], ctx: &Ctx, seed: u64, step: u64) -> Result<(Tensor, Terms)> {
         let (v0, v1) = self.frames(pairs)?;
-        let slots: Vec<&PreparedFrame> = v0.iter().chain(&v1).collect();
-        let batch = NetBatch::from_frames(&slots)?;
-        let what = || format!("step {step}, pairs {}", describe(pairs));
-        let f = self.net.forward(&batch, ctx).map_err(|e| candle(e, &what()))?;
-        let n = pairs.len();
-        let mut total: Option<Tensor> = None;
-        let mut terms = Terms::default();
-        for b in 0..n {
-            let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
-            let (f0, f1) = (f.get(b).map_err(|e| candle(e, &what()))?, f.get(n + b).map_err(|e| candle(e, &what()))?);
-            let (l, t) = pair_loss(&f0, &f1, &v0[b], &v1[b], &self.cfg.loss, seeded_subsets(&self.cfg.loss, pair_seed))
-                .map_err(|e| candle(e, &what()))?;
-            if !t.total.is_finite() {
-                return Err(Error::Invalid(format!(
-                    "non-finite loss at step {step} in pair {} ({t:?}); stopping (nothing is skipped)",
-                    describe(&pairs[b..b + 1])
-                )));
-            }
-            terms.add(&t, 1.0 / n as f64);
-            total = Some(match total {
-                Some(s) => (s + l).map_err(|e| candle(e, &what()))?,
-                None => l,
-            });
-        }
-        let total = (total.expect("a batch has pairs") / n as f64).map_err(|e| candle(e, &what()))?;
-        Ok((total, terms))
+        batch_loss(&self.net, &self.cfg.loss, &v0, &v1, ctx, seed, step)
+            .map_err(|e| Error::Invalid(format!("step {step}, pairs {}: {e}", describe(pairs))))
     }
 
     fn validate(&self, pairs: &[PairRecord]) -> Result<Terms> {
@@ -176,6 +151,89 @@ impl Trainer<'_> {
         }
         Ok(mean)
     }
+}
+
+/// The batch-mean loss of pairs (v0[b], v1[b]) (a graph to differentiate when `ctx` trains)
+/// and its terms. A non-finite loss is an error naming the pair.
+pub fn batch_loss(
+    net: &PointMbf,
+    cfg: &LossConfig,
+    v0: &[PreparedFrame],
+    v1: &[PreparedFrame],
+    ctx: &Ctx,
+    seed: u64,
+    step: u64,
+) -> Result<(Tensor, Terms)> {
+    let slots: Vec<&PreparedFrame> = v0.iter().chain(v1).collect();
+    let batch = NetBatch::from_frames(&slots)?;
+    let f = net.forward(&batch, ctx).map_err(|e| candle(e, "network"))?;
+    let n = v0.len();
+    let mut total: Option<Tensor> = None;
+    let mut terms = Terms::default();
+    for b in 0..n {
+        let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
+        let (f0, f1) = (f.get(b).map_err(|e| candle(e, "features"))?, f.get(n + b).map_err(|e| candle(e, "features"))?);
+        let (l, t) =
+            pair_loss(&f0, &f1, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
+        if !t.total.is_finite() {
+            return Err(Error::Invalid(format!(
+                "non-finite loss in pair {} {}/{} ({t:?}); stopping (nothing is skipped)",
+                v0[b].sequence, v0[b].frame_id, v1[b].frame_id
+            )));
+        }
+        terms.add(&t, 1.0 / n as f64);
+        total = Some(match total {
+            Some(s) => (s + l).map_err(|e| candle(e, "loss"))?,
+            None => l,
+        });
+    }
+    let total =
+        (total.ok_or_else(|| Error::Invalid("an empty batch".into()))? / n as f64).map_err(|e| candle(e, "loss"))?;
+    Ok((total, terms))
+}
+
+/// `bench train`: one training step on a synthetic batch of `batch` pairs of 128x128 views,
+/// forward (network + matching + RANSAC + renders + loss) and backward timed apart.
+pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
+    use crate::prep::frame::PrepConfig;
+    use crate::synth::{prepared_frames, SynthConfig, SynthLayout};
+    let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, frames: 20 + batch, ..SynthConfig::default() };
+    let ids: Vec<usize> = (0..batch).flat_map(|i| [i, i + 20]).collect();
+    let frames = prepared_frames(&cfg, 0, &ids, &PrepConfig::for_dataset(crate::ingest::Dataset::ThreeDMatch));
+    let (v0, v1): (Vec<_>, Vec<_>) = frames.chunks(2).map(|c| (c[0].clone(), c[1].clone())).unzip();
+    let train = TrainConfig::default();
+    let params = Params::seeded(train.seed);
+    let net = PointMbf::new(&net_config(&train)?, &params.var_builder(DType::F32)).map_err(|e| candle(e, "network"))?;
+    let mut fwd = Vec::new();
+    let mut bwd = Vec::new();
+    for step in 0..runs.max(1) as u64 + 1 {
+        let t = Instant::now();
+        let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &Ctx::training(), train.seed, step)?;
+        let f = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        loss.backward().map_err(|e| candle(e, "backward"))?;
+        if step > 0 {
+            fwd.push(f);
+            bwd.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (f, b) = (med(&mut fwd), med(&mut bwd));
+    // Convolutions: forward once, backward twice (input and weight gradients).
+    let conv = 3.0 * 2.0 * batch as f64 * crate::model::infer::conv_flops(128, true);
+    Ok(format!(
+        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)",
+        rayon::current_num_threads(),
+        fwd.len(),
+        f,
+        b,
+        f + b,
+        conv / 1e9,
+        conv / (f + b) / 1e9
+    ))
 }
 
 fn describe(pairs: &[PairRecord]) -> String {

@@ -4,6 +4,7 @@
 
 use super::{fwd1, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 use std::sync::Arc;
 
 fn rows_cols(shape: &Shape, what: &str) -> Result<(usize, usize)> {
@@ -98,35 +99,41 @@ pub struct GatherMax {
 }
 
 impl GatherMax {
-    /// The winning neighbour of each output element (u32::MAX: a shadow row won).
-    fn argmax<T: Real>(&self, x: &[T], m: usize, c: usize) -> Vec<u32> {
+    /// The winning neighbour of each output element (u32::MAX: a shadow row won) and the
+    /// maxima, rows in parallel.
+    fn argmax<T: Real>(&self, x: &[T], m: usize, c: usize) -> (Vec<u32>, Vec<T>) {
         let n = self.idx.len() / self.k.max(1);
         let mut arg = vec![u32::MAX; n * c];
-        let mut best = vec![T::zero(); c];
-        for i in 0..n {
+        let mut best = vec![T::zero(); n * c];
+        arg.par_chunks_mut(c.max(1)).zip(best.par_chunks_mut(c.max(1))).enumerate().for_each(|(i, (a, b))| {
             let row = &self.idx[i * self.k..(i + 1) * self.k];
-            let a = &mut arg[i * c..(i + 1) * c];
             for (jj, &j) in row.iter().enumerate() {
                 let j = j as usize;
                 if j >= m {
-                    for (ch, b) in best.iter_mut().enumerate() {
-                        if jj == 0 || T::zero() > *b {
-                            *b = T::zero();
-                            a[ch] = u32::MAX;
+                    // The shadow's zero row.
+                    for (bv, av) in b.iter_mut().zip(a.iter_mut()) {
+                        if jj == 0 || T::zero() > *bv {
+                            *bv = T::zero();
+                            *av = u32::MAX;
                         }
                     }
                     continue;
                 }
                 let xr = &x[j * c..(j + 1) * c];
-                for ch in 0..c {
-                    if jj == 0 || xr[ch] > best[ch] {
-                        best[ch] = xr[ch];
-                        a[ch] = j as u32;
+                if jj == 0 {
+                    b.copy_from_slice(xr);
+                    a.iter_mut().for_each(|v| *v = j as u32);
+                    continue;
+                }
+                for ((bv, av), &xv) in b.iter_mut().zip(a.iter_mut()).zip(xr) {
+                    if xv > *bv {
+                        *bv = xv;
+                        *av = j as u32;
                     }
                 }
             }
-        }
-        arg
+        });
+        (arg, best)
     }
 }
 
@@ -136,12 +143,7 @@ impl Kernel1 for GatherMax {
         if self.k == 0 || self.idx.len() % self.k != 0 {
             bail!("gather_max: {} indices are not a multiple of K = {}", self.idx.len(), self.k);
         }
-        let arg = self.argmax(x, m, c);
-        let out = arg
-            .iter()
-            .enumerate()
-            .map(|(e, &j)| if j == u32::MAX { T::zero() } else { x[j as usize * c + e % c] })
-            .collect();
+        let (_, out) = self.argmax(x, m, c);
         Ok((out, Shape::from((self.idx.len() / self.k, c))))
     }
 }
@@ -156,7 +158,7 @@ impl Kernel1 for GatherMaxBwd {
     fn run<T: Real>(&self, g: &[T], _shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (m, c) = rows_cols(self.x.shape(), "gather_max backward")?;
         let x: Vec<T> = self.x.flatten_all()?.to_vec1()?;
-        let arg = self.op.argmax(&x, m, c);
+        let (arg, _) = self.op.argmax(&x, m, c);
         let mut dx = vec![T::zero(); m * c];
         for (e, (&j, &gv)) in arg.iter().zip(g).enumerate() {
             if j != u32::MAX {
@@ -220,7 +222,7 @@ impl Kernel1 for KpAggregate {
             bail!("kp_aggregate: {} influences for {n} x {k} x {m}", self.infl.len());
         }
         let mut out = vec![T::zero(); n * m * c];
-        out.chunks_mut(m * c).enumerate().for_each(|(i, o)| {
+        out.par_chunks_mut((m * c).max(1)).enumerate().for_each(|(i, o)| {
             for j in 0..k {
                 let s = self.idx[i * k + j] as usize;
                 if s >= rows {

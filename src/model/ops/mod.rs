@@ -57,6 +57,7 @@ pub(crate) fn fwd2<K: Kernel2>(
 }
 
 pub mod act;
+pub mod bilinear;
 pub mod conv;
 pub mod gather;
 #[cfg(test)]
