@@ -138,21 +138,35 @@ pub fn conv_counts(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> 
     (0..LEVELS).map(|l| radius_counts(&g.pts[l], &g.pts[l], cfg.radii[l])).collect()
 }
 
+/// The neighbour and cross-modal tables of one view (see [`PreparedFrame`]).
+pub struct Tables {
+    pub conv: Vec<IndexTable>,
+    pub pool: Vec<IndexTable>,
+    pub up: Vec<IndexTable>,
+    pub p2i: Vec<IndexTable>,
+    pub i2p: Vec<IndexTable>,
+}
+
+/// Every table of a view from its point levels and image point pyramid.
+pub fn tables(pts: &[Vec<[f32; 3]>], img_pts: &[Vec<[f32; 3]>], cfg: &PrepConfig) -> Tables {
+    let mut t = Tables { conv: Vec::new(), pool: Vec::new(), up: Vec::new(), p2i: Vec::new(), i2p: Vec::new() };
+    for l in 0..LEVELS {
+        let r = cfg.radii[l];
+        t.conv.push(radius_table(&pts[l], &pts[l], r, cfg.limits[l]).0);
+        if l + 1 < LEVELS {
+            t.pool.push(radius_table(&pts[l], &pts[l + 1], r, cfg.limits[l]).0);
+            t.up.push(knn_within(&pts[l + 1], &pts[l], 2.0 * r, 1));
+        }
+        t.p2i.push(knn_within(&pts[l], &img_pts[l], r, 1));
+        t.i2p.push(knn_within(&img_pts[l], &pts[l], r, cfg.k_v2g));
+    }
+    t
+}
+
 pub fn prepare_frame(rec: &FrameRecord, frame: &LoadedFrame, cfg: &PrepConfig) -> PreparedFrame {
     let rgb = resize::resize_rgb(&frame.rgb, cfg.size as u32).into_raw();
     let Geometry { depth, k, img_pts, pts } = geometry(rec, frame, cfg);
-    let mut conv = Vec::new();
-    let (mut pool, mut up, mut p2i, mut i2p) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for l in 0..LEVELS {
-        let r = cfg.radii[l];
-        conv.push(radius_table(&pts[l], &pts[l], r, cfg.limits[l]).0);
-        if l + 1 < LEVELS {
-            pool.push(radius_table(&pts[l], &pts[l + 1], r, cfg.limits[l]).0);
-            up.push(knn_within(&pts[l + 1], &pts[l], 2.0 * r, 1));
-        }
-        p2i.push(knn_within(&pts[l], &img_pts[l], r, 1));
-        i2p.push(knn_within(&img_pts[l], &pts[l], r, cfg.k_v2g));
-    }
+    let Tables { conv, pool, up, p2i, i2p } = tables(&pts, &img_pts, cfg);
     PreparedFrame {
         dataset: rec.dataset,
         scene: rec.scene.clone(),

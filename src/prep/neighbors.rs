@@ -237,7 +237,7 @@ pub fn radius_table(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: 
 }
 
 /// Up to `k` nearest supports strictly within `r` of each query, by (distance, index);
-/// always `k` columns.
+/// as many columns as the largest neighbourhood, at most `k`.
 pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize) -> IndexTable {
     let shadow = supports.len() as i32;
     if supports.is_empty() {
@@ -249,8 +249,9 @@ pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize)
         let idx = queries.par_iter().map(|q| grid.nearest(q, r).map_or(shadow, |k| (k & 0xffff_ffff) as i32)).collect();
         return IndexTable { width: 1, shadow, idx };
     }
-    let (idx, _) = search(supports, queries, r, k);
-    IndexTable { width: k, shadow, idx }
+    // As the reference's collate: the table is as wide as the largest neighbourhood (at
+    // most k), so a row that fills it has no shadow entry to join a max.
+    radius_table(supports, queries, r, k).0
 }
 
 #[cfg(test)]
