@@ -1,6 +1,7 @@
 //! mbf-pipe: an offline batch pipeline reproducing PointMBF (ICCV 2023).
 //! One module per stage; pure computation apart from I/O.
 
+pub mod alloc;
 pub mod bench;
 pub mod depth;
 pub mod error;

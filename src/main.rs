@@ -11,6 +11,9 @@ use mbf_pipe::report::Format;
 use mbf_pipe::synth::{SynthConfig, SynthLayout};
 use std::path::PathBuf;
 
+#[global_allocator]
+static ALLOC: mbf_pipe::alloc::Counting = mbf_pipe::alloc::Counting;
+
 #[derive(Parser)]
 #[command(
     name = "mbf-pipe",
@@ -158,6 +161,9 @@ enum Cmd {
         /// Also write OUT/last.safetensors every N steps.
         #[arg(long)]
         checkpoint_every: Option<u64>,
+        /// Validate on the first N pairs of the validation split only.
+        #[arg(long)]
+        val_pairs: Option<usize>,
         /// Continue from OUT/last.safetensors (same data order and random draws).
         #[arg(long)]
         resume: bool,
@@ -218,7 +224,7 @@ enum Cmd {
     },
     /// Run a scheduled reproduction described by a pipelines/*.toml file.
     Run { config: PathBuf },
-    /// Every built stage on freshly synthesised data: synth, ingest, pairs, prepare, eval, report.
+    /// Every stage on freshly synthesised data: synth, ingest, pairs, prepare, a short train, eval, report.
     Demo {
         #[arg(long, default_value = "demo-work")]
         out: PathBuf,
@@ -335,6 +341,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             val_every,
             checkpoint_every,
+            val_pairs,
             resume,
         } => {
             let mut cfg = match config {
@@ -348,6 +355,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.seed = seed.unwrap_or(cfg.seed);
             cfg.val_every = val_every.unwrap_or(cfg.val_every);
             cfg.checkpoint_every = checkpoint_every.or(cfg.checkpoint_every);
+            cfg.val_pairs = val_pairs.or(cfg.val_pairs);
             let s = mbf_pipe::train::train(&work, &out, &cfg, resume)?;
             println!("{}", mbf_pipe::pipeline::describe_train(&s));
         }

@@ -51,14 +51,6 @@ fn mini48_on_our_own_tables_differs_only_by_tie_order() {
         let pts = vec![l0, l1, l2];
         let Tables { conv, pool, up, p2i, i2p } = tables(&pts, &img, &cfg);
         frames.push(PreparedFrame {
-            dataset: mbf_pipe::ingest::Dataset::ThreeDMatch,
-            scene: "golden".into(),
-            sequence: "golden".into(),
-            frame_id: v as i64,
-            rgb: io.i64(&format!("input.rgb_u8_{v}")).unwrap().data.iter().map(|&x| x as u8).collect(),
-            depth: io.f32(&format!("input.depth_{v}")).unwrap().data,
-            k: mbf_pipe::geom::Intrinsics { fx: 41.25, fy: 41.25, cx: 24.0, cy: 24.0 },
-            pose: mbf_pipe::geom::Pose::identity(),
             img_pts: img,
             pts,
             conv,
@@ -66,6 +58,7 @@ fn mini48_on_our_own_tables_differs_only_by_tie_order() {
             up,
             p2i,
             i2p,
+            ..mbf_pipe::model::golden::golden_frame(&io, v).unwrap()
         });
     }
     let batch = NetBatch::from_frames(&[&frames[0], &frames[1]]).unwrap();

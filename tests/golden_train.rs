@@ -6,6 +6,7 @@
 use candle_core::{DType, Tensor};
 use mbf_pipe::io::tensors::TensorFile;
 use mbf_pipe::model::batch::from_golden;
+use mbf_pipe::model::golden::golden_frame;
 use mbf_pipe::model::net::PointMbf;
 use mbf_pipe::model::params::Params;
 use mbf_pipe::model::{Ctx, NetConfig};
@@ -120,29 +121,6 @@ fn train48_network_gradients_and_running_stats_match() {
     assert!(worst < 1e-4);
 }
 
-/// A PreparedFrame holding what the loss reads of golden view `v`: colour, depth, K and the
-/// pixel cloud (the network reads the golden's own tables).
-fn golden_view(io: &TensorFile, v: usize) -> mbf_pipe::prep::frame::PreparedFrame {
-    let k = io.f32("input.K").unwrap().data;
-    mbf_pipe::prep::frame::PreparedFrame {
-        dataset: mbf_pipe::ingest::Dataset::ThreeDMatch,
-        scene: "golden".into(),
-        sequence: "golden".into(),
-        frame_id: v as i64,
-        rgb: io.i64(&format!("input.rgb_u8_{v}")).unwrap().data.iter().map(|&x| x as u8).collect(),
-        depth: io.f32(&format!("input.depth_{v}")).unwrap().data,
-        k: mbf_pipe::geom::Intrinsics { fx: k[0] as f64, fy: k[4] as f64, cx: k[2] as f64, cy: k[5] as f64 },
-        pose: mbf_pipe::geom::Pose::identity(),
-        img_pts: vec![io.points(&format!("batch.points_img_{v}")).unwrap()],
-        pts: vec![],
-        conv: vec![],
-        pool: vec![],
-        up: vec![],
-        p2i: vec![],
-        i2p: vec![],
-    }
-}
-
 /// The whole step: network, matches, RANSAC on the recorded subsets, both renders, the loss
 /// terms, every parameter gradient through the renderer and the Procrustes SVD, and the Adam
 /// update. GOLDEN.md: the render is discontinuous, so end to end ~1e-3 gradient agreement is
@@ -155,7 +133,7 @@ fn train48_whole_step_losses_gradients_and_update_match() {
     let f = net.forward(&batch, &Ctx::training()).unwrap();
     let sub = tr.i64("train.align.subsets").unwrap();
     let subsets: Vec<Vec<usize>> = sub.data.chunks(80).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
-    let (v0, v1) = (golden_view(&io, 0), golden_view(&io, 1));
+    let (v0, v1) = (golden_frame(&io, 0).unwrap(), golden_frame(&io, 1).unwrap());
     let cfg = LossConfig::default();
     let (loss, terms) = pair_loss(&f.get(0).unwrap(), &f.get(1).unwrap(), &v0, &v1, &cfg, |_| subsets).unwrap();
     let want = |n: &str| tr.f64(n).unwrap().data[0];

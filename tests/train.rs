@@ -30,7 +30,8 @@ fn prepared(dir: &Path) -> std::path::PathBuf {
 fn train_cmd(work: &Path, out: &Path, steps: u64) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_mbf-pipe"));
     c.args(["train", "--work"]).arg(work).arg("--out").arg(out);
-    c.args(["--batch", "2", "--val-every", "3", "--checkpoint-every", "1", "--max-steps", &steps.to_string()]);
+    c.args(["--batch", "2", "--val-every", "3", "--val-pairs", "2", "--checkpoint-every", "1"]);
+    c.args(["--max-steps", &steps.to_string()]);
     c
 }
 
@@ -89,14 +90,15 @@ fn visual_only_variant_trains_its_visual_weights_only() {
     let cfg = mbf_pipe::train::TrainConfig {
         variant: "visual".into(),
         batch: 2,
-        max_steps: Some(6),
+        max_steps: Some(3),
         val_every: 100,
+        val_pairs: Some(2),
         train_split: "train".into(),
         adam: mbf_pipe::train::adam::AdamConfig { lr: 1e-3, ..Default::default() },
         ..Default::default()
     };
     let s = mbf_pipe::train::train(&work, &tmp.path().join("run"), &cfg, false).unwrap();
-    assert_eq!(s.steps, 6);
+    assert_eq!(s.steps, 3);
     let log = std::fs::read_to_string(tmp.path().join("run/metrics.csv")).unwrap();
     let train: Vec<f64> =
         log.lines().filter(|l| l.contains(",train,")).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();

@@ -24,6 +24,10 @@ impl TensorFile {
         Ok(TensorFile { path: path.to_owned(), bytes })
     }
 
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     fn st(&self) -> SafeTensors<'_> {
         SafeTensors::deserialize(&self.bytes).expect("validated in open")
     }

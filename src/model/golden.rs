@@ -9,9 +9,36 @@ use super::params::Params;
 use super::{BnMode, Ctx, NetConfig};
 use crate::error::{Error, Result};
 use crate::io::tensors::TensorFile;
+use crate::prep::frame::PreparedFrame;
 use candle_core::{DType, Tensor};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+
+/// View `v` of a recorded case as a [`PreparedFrame`]: colour, depth, K, identity pose and the
+/// pixel cloud; the point levels and tables are left empty for the caller to fill.
+pub fn golden_frame(io: &TensorFile, v: usize) -> Result<PreparedFrame> {
+    let k = io.f32("input.K")?.data;
+    if k.len() != 9 {
+        return Err(Error::Invalid(format!("{}: input.K holds {} values, not 9", io.path().display(), k.len())));
+    }
+    Ok(PreparedFrame {
+        dataset: crate::ingest::Dataset::ThreeDMatch,
+        scene: "golden".into(),
+        sequence: "golden".into(),
+        frame_id: v as i64,
+        rgb: io.i64(&format!("input.rgb_u8_{v}"))?.data.iter().map(|&x| x as u8).collect(),
+        depth: io.f32(&format!("input.depth_{v}"))?.data,
+        k: crate::geom::Intrinsics { fx: k[0] as f64, fy: k[4] as f64, cx: k[2] as f64, cy: k[5] as f64 },
+        pose: crate::geom::Pose::identity(),
+        img_pts: vec![io.points(&format!("batch.points_img_{v}"))?],
+        pts: vec![],
+        conv: vec![],
+        pool: vec![],
+        up: vec![],
+        p2i: vec![],
+        i2p: vec![],
+    })
+}
 
 /// Agreement of one recorded tensor.
 #[derive(Clone, Debug)]

@@ -116,10 +116,10 @@ pub fn bench_features(runs: usize) -> Result<String> {
     let batch = NetBatch::from_frames(&[&frames[0], &frames[1]])?;
     let ctx = Ctx::profiling(BnMode::Eval);
     net.forward(&batch, &ctx).map_err(|e| Error::Invalid(e.to_string()))?;
-    let mut stages = ctx.stage_ms();
+    let mut stages = ctx.stages();
     stages.sort_by(|a, b| b.1.total_cmp(&a.1));
     out.push_str("  full model, slowest steps (ms until each named intermediate):");
-    for (name, ms) in stages.iter().take(12) {
+    for (name, ms, _) in stages.iter().take(12) {
         write!(out, " {name} {ms:.0};").unwrap();
     }
     out.push('\n');

@@ -27,8 +27,9 @@ pub struct Ctx {
     /// Views per pair: BatchNorm batch statistics are taken per view group.
     pub views_per_pair: usize,
     record: Option<RefCell<BTreeMap<String, Tensor>>>,
-    /// When profiling: the time each named intermediate became ready (ops are eager).
-    times: Option<RefCell<Vec<(String, std::time::Instant)>>>,
+    /// When profiling: the time each named intermediate became ready (ops are eager) and the
+    /// heap bytes live then (`crate::alloc`).
+    times: Option<RefCell<Vec<(String, std::time::Instant, usize)>>>,
     pub bn_updates: RefCell<Vec<(String, Tensor)>>,
 }
 
@@ -48,20 +49,27 @@ impl Ctx {
 
     /// Inference that notes when each stage ends (`bench features`).
     pub fn profiling(bn: BnMode) -> Self {
-        let start = vec![("start".to_string(), std::time::Instant::now())];
-        Ctx { times: Some(RefCell::new(start)), ..Ctx::inference(bn) }
+        Ctx::inference(bn).profiled()
     }
 
-    /// Milliseconds from the previous named intermediate to each one, in forward order.
-    pub fn stage_ms(&self) -> Vec<(String, f64)> {
+    /// The same context, also noting when each stage ends and the heap then (`bench`).
+    pub fn profiled(self) -> Self {
+        let start = vec![("start".to_string(), std::time::Instant::now(), crate::alloc::live())];
+        Ctx { times: Some(RefCell::new(start)), ..self }
+    }
+
+    /// Per named intermediate, in forward order: milliseconds since the previous one, and the
+    /// heap bytes it and everything kept before it hold (live bytes then minus at the start).
+    pub fn stages(&self) -> Vec<(String, f64, isize)> {
         let Some(t) = &self.times else { return Vec::new() };
         let t = t.borrow();
-        t.windows(2).map(|w| (w[1].0.clone(), (w[1].1 - w[0].1).as_secs_f64() * 1e3)).collect()
+        let base = t[0].2 as isize;
+        t.windows(2).map(|w| (w[1].0.clone(), (w[1].1 - w[0].1).as_secs_f64() * 1e3, w[1].2 as isize - base)).collect()
     }
 
     pub fn record(&self, name: &str, t: &Tensor) {
         if let Some(times) = &self.times {
-            times.borrow_mut().push((name.to_string(), std::time::Instant::now()));
+            times.borrow_mut().push((name.to_string(), std::time::Instant::now(), crate::alloc::live()));
         }
         if let Some(r) = &self.record {
             r.borrow_mut().insert(name.to_string(), t.clone());

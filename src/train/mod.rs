@@ -206,16 +206,22 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
     let net = PointMbf::new(&net_config(&train)?, &params.var_builder(DType::F32)).map_err(|e| candle(e, "network"))?;
     let mut fwd = Vec::new();
     let mut bwd = Vec::new();
+    let mut memory = String::new();
     for step in 0..runs.max(1) as u64 + 1 {
+        let base = crate::alloc::live();
+        crate::alloc::reset_peak();
+        let ctx = Ctx::training().profiled();
         let t = Instant::now();
-        let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &Ctx::training(), train.seed, step)?;
+        let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step)?;
         let f = t.elapsed().as_secs_f64();
+        let kept = crate::alloc::live() - base;
         let t = Instant::now();
         loss.backward().map_err(|e| candle(e, "backward"))?;
         if step > 0 {
             fwd.push(f);
             bwd.push(t.elapsed().as_secs_f64());
         }
+        memory = memory_profile(&ctx.stages(), kept, crate::alloc::peak() - base);
     }
     let med = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -233,7 +239,25 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         f + b,
         conv / 1e9,
         conv / (f + b) / 1e9
-    ))
+    ) + &memory)
+}
+
+/// Where a step's heap goes: what the network's forward keeps, the largest growths from one
+/// named intermediate to the next, what the whole forward keeps for backward, and the peak.
+fn memory_profile(stages: &[(String, f64, isize)], kept: usize, peak: usize) -> String {
+    const MB: f64 = 1e6;
+    let Some(net) = stages.last() else { return String::new() };
+    let mut growth: Vec<(&str, isize)> =
+        stages.iter().scan(0, |prev, (name, _, live)| Some((name.as_str(), live - std::mem::replace(prev, *live)))).collect();
+    growth.sort_by_key(|g| -g.1);
+    let top: Vec<String> = growth.iter().take(10).map(|(n, b)| format!("{n} {:.0}", *b as f64 / MB)).collect();
+    format!(
+        "\n  heap: the network's forward keeps {:.0} MB (largest growths, MB: {}); the whole forward keeps {:.0} MB for backward; peak {:.0} MB",
+        net.2 as f64 / MB,
+        top.join(", "),
+        kept as f64 / MB,
+        peak as f64 / MB
+    )
 }
 
 fn describe(pairs: &[PairRecord]) -> String {
