@@ -214,14 +214,14 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         let t = Instant::now();
         let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step)?;
         let f = t.elapsed().as_secs_f64();
-        let kept = crate::alloc::live() - base;
+        let kept = crate::alloc::live().saturating_sub(base);
         let t = Instant::now();
         loss.backward().map_err(|e| candle(e, "backward"))?;
         if step > 0 {
             fwd.push(f);
             bwd.push(t.elapsed().as_secs_f64());
         }
-        memory = memory_profile(&ctx.stages(), kept, crate::alloc::peak() - base);
+        memory = memory_profile(&ctx.stages(), kept, crate::alloc::peak().saturating_sub(base));
     }
     let med = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
