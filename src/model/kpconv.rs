@@ -2,11 +2,12 @@
 //! instance norm, ResNet bottlenecks, strided blocks and nearest up-sampling.
 
 use super::batch::{Level, Table};
-use super::ops::gather::{gather_max, gather_rows, KpAggregate};
+use super::ops::gather::{gather_max, gather_rows, Influences, KpAggregate};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
+use std::borrow::Cow;
 use std::sync::Arc;
 
 /// KPConv influence extent relative to the layer radius (KP_extent / conv_radius = 2 / 2.5).
@@ -88,14 +89,46 @@ impl KpConv {
         Ok(KpConv { w: w.reshape((m * cin, cout))?, kernel, extent: EXTENT * radius as f32 })
     }
 
+    /// out = sum_m W_m^T (sum_nb h x_nb), divided by the count of neighbours whose feature
+    /// row sums to > 0 (at least 1): the reference's normalisation, quirk included.
+    pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
+        let infl = Arc::new(Geometry {
+            queries: queries.to_vec(),
+            supports: supports.to_vec(),
+            idx: t.idx.clone(),
+            k: t.width,
+            kernel: self.kernel.clone(),
+            extent: self.extent,
+        });
+        let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
+        let agg = x.contiguous()?.apply_op1(op)?;
+        let y = agg.matmul(&self.w)?;
+        let counts = positive_counts(x, t)?;
+        y.broadcast_div(&Tensor::from_vec(counts, (queries.len(), 1), &Device::Cpu)?.to_dtype(x.dtype())?)
+    }
+}
+
+/// What a KPConv's influences are computed from; the aggregation asks for them in forward and
+/// again in backward, so the graph keeps 24 bytes per point instead of 4 K M (the level-0
+/// influences were the largest single holder of training memory, docs/BENCHMARKS.md).
+struct Geometry {
+    queries: Vec<[f32; 3]>,
+    supports: Vec<[f32; 3]>,
+    idx: Arc<Vec<u32>>,
+    k: usize,
+    kernel: Vec<[f32; 3]>,
+    extent: f32,
+}
+
+impl Influences for Geometry {
     /// Influences [N, K, M] of each query's neighbours on the kernel points (f32, as the
     /// reference: the shadow neighbour sits at 1e6 and so has none).
-    fn influences(&self, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Vec<f32> {
-        let (k, m) = (t.width, self.kernel.len());
-        let mut h = vec![0f32; queries.len() * k * m];
-        h.par_chunks_mut(k * m).zip(queries.par_iter()).enumerate().for_each(|(i, (hi, q))| {
+    fn get(&self) -> Cow<'_, [f32]> {
+        let (k, m) = (self.k, self.kernel.len());
+        let mut h = vec![0f32; self.queries.len() * k * m];
+        h.par_chunks_mut((k * m).max(1)).zip(self.queries.par_iter()).enumerate().for_each(|(i, (hi, q))| {
             for j in 0..k {
-                let Some(s) = supports.get(t.idx[i * k + j] as usize) else { continue };
+                let Some(s) = self.supports.get(self.idx[i * k + j] as usize) else { continue };
                 let d = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
                 for (mi, kp) in self.kernel.iter().enumerate() {
                     let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
@@ -104,18 +137,7 @@ impl KpConv {
                 }
             }
         });
-        h
-    }
-
-    /// out = sum_m W_m^T (sum_nb h x_nb), divided by the count of neighbours whose feature
-    /// row sums to > 0 (at least 1): the reference's normalisation, quirk included.
-    pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
-        let infl = Arc::new(self.influences(queries, supports, t));
-        let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
-        let agg = x.contiguous()?.apply_op1(op)?;
-        let y = agg.matmul(&self.w)?;
-        let counts = positive_counts(x, t)?;
-        y.broadcast_div(&Tensor::from_vec(counts, (queries.len(), 1), &Device::Cpu)?.to_dtype(x.dtype())?)
+        Cow::Owned(h)
     }
 }
 

@@ -203,9 +203,21 @@ pub fn gather_max(x: &Tensor, idx: &Arc<Vec<u32>>, k: usize) -> Result<Tensor> {
 pub struct KpAggregate {
     pub idx: Arc<Vec<u32>>,
     pub k: usize,
-    /// [N, K, M] influences; most are 0 (a neighbour is near few kernel points).
-    pub infl: Arc<Vec<f32>>,
+    /// The [N, K, M] influences; most are 0 (a neighbour is near few kernel points).
+    pub infl: Arc<dyn Influences>,
     pub m: usize,
+}
+
+/// Where a [`KpAggregate`] gets its influences: a source that computes them can be asked
+/// again in backward instead of keeping N K M floats alive in the graph.
+pub trait Influences: Send + Sync {
+    fn get(&self) -> std::borrow::Cow<'_, [f32]>;
+}
+
+impl Influences for Vec<f32> {
+    fn get(&self) -> std::borrow::Cow<'_, [f32]> {
+        std::borrow::Cow::Borrowed(self)
+    }
 }
 
 struct KpAggregateBwd {
@@ -218,8 +230,9 @@ impl Kernel1 for KpAggregate {
         let (rows, c) = rows_cols(shape, "kp_aggregate")?;
         let (k, m) = (self.k, self.m);
         let n = self.idx.len() / k.max(1);
-        if self.infl.len() != n * k * m {
-            bail!("kp_aggregate: {} influences for {n} x {k} x {m}", self.infl.len());
+        let infl = self.infl.get();
+        if infl.len() != n * k * m {
+            bail!("kp_aggregate: {} influences for {n} x {k} x {m}", infl.len());
         }
         let mut out = vec![T::zero(); n * m * c];
         out.par_chunks_mut((m * c).max(1)).enumerate().for_each(|(i, o)| {
@@ -229,7 +242,7 @@ impl Kernel1 for KpAggregate {
                     continue;
                 }
                 let xs = &x[s * c..(s + 1) * c];
-                for (mi, &h) in self.infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
+                for (mi, &h) in infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
                     if h != 0.0 {
                         let h = T::from_f64(h as f64);
                         for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(xs) {
@@ -248,6 +261,10 @@ impl Kernel1 for KpAggregateBwd {
         let (n, mc) = rows_cols(shape, "kp_aggregate backward")?;
         let (k, m) = (self.op.k, self.op.m);
         let c = mc / m;
+        let infl = self.op.infl.get();
+        if infl.len() != n * k * m {
+            bail!("kp_aggregate backward: {} influences for {n} x {k} x {m}", infl.len());
+        }
         let mut dx = vec![T::zero(); self.rows * c];
         for i in 0..n {
             let gi = &g[i * mc..(i + 1) * mc];
@@ -257,7 +274,7 @@ impl Kernel1 for KpAggregateBwd {
                     continue;
                 }
                 let d = &mut dx[s * c..(s + 1) * c];
-                for (mi, &h) in self.op.infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
+                for (mi, &h) in infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
                     if h != 0.0 {
                         let h = T::from_f64(h as f64);
                         for (dv, &gv) in d.iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
