@@ -16,7 +16,8 @@ pub enum Which {
     Corr,
     /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
     Features,
-    /// One training step, batch 8 pairs of 128x128 views, forward and backward.
+    /// One training step, batch 2 pairs of 128x128 views (8 does not fit 24 GiB), forward and
+    /// backward, with the heap per network stage.
     Train,
 }
 

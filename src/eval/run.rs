@@ -13,6 +13,7 @@ use crate::prep::pyramid::filter_holes;
 use crate::prep::reader::ShardStore;
 use crate::register::correspondences::correspondences;
 use crate::register::ransac::{ransac, RansacConfig};
+use crate::register::{depth_mask, matched_points};
 use crate::rng::Rng;
 use rayon::prelude::*;
 use std::path::Path;
@@ -124,9 +125,7 @@ impl Registrar {
             None => None,
         };
         let mut cfg = match &opts.variant {
-            Some(v) => NetConfig::variant(v).ok_or_else(|| {
-                Error::Invalid(format!("unknown variant `{v}` (known: {})", crate::model::config::VARIANTS.join(", ")))
-            })?,
+            Some(v) => NetConfig::named(v)?,
             None => saved.unwrap_or_default(),
         };
         cfg.k_v2g = opts.k_v2g;
@@ -189,19 +188,20 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
                 let (d0, d1) = net.features(&f0, &f1)?;
                 features_ms = t.elapsed().as_secs_f64() * 1e3;
                 let t = Instant::now();
-                let valid = |f: &crate::prep::frame::PreparedFrame| {
-                    f.img_pts[0].iter().map(|q| q[2] != 0.0).collect::<Vec<_>>()
-                };
-                let m =
-                    correspondences(&d0, &d1, crate::model::net::FEAT_DIM, &valid(&f0), &valid(&f1), MATCHES_PER_SIDE);
+                let (p0, p1) = (&f0.img_pts[0], &f1.img_pts[0]);
+                let m = correspondences(
+                    &d0,
+                    &d1,
+                    crate::model::net::FEAT_DIM,
+                    &depth_mask(p0),
+                    &depth_mask(p1),
+                    MATCHES_PER_SIDE,
+                );
                 correspondences_ms = t.elapsed().as_secs_f64() * 1e3;
                 t_fit = Instant::now();
-                let pick = |f: &crate::prep::frame::PreparedFrame, idx: &[u32]| -> Vec<[f64; 3]> {
-                    idx.iter().map(|&i| f.img_pts[0][i as usize].map(|x| x as f64)).collect()
-                };
                 let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
                 let cfg = RansacConfig { seed, ..RansacConfig::test() };
-                pred = ransac(&pick(&f0, &m.idx0), &pick(&f1, &m.idx1), &w, &cfg).rt;
+                pred = ransac(&matched_points(p0, &m.idx0), &matched_points(p1, &m.idx1), &w, &cfg).rt;
                 n_corr = Some(m.weight.len() as i64);
             }
         }

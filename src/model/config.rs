@@ -63,6 +63,13 @@ pub const VARIANTS: [&str; 11] =
     ["full", "visual", "geometric", "rgbd", "cat", "no-residual", "encoder", "decoder", "no-concat", "v2g", "g2v"];
 
 impl NetConfig {
+    /// [`NetConfig::variant`], or an error listing the known names.
+    pub fn named(name: &str) -> crate::error::Result<NetConfig> {
+        NetConfig::variant(name).ok_or_else(|| {
+            crate::error::Error::Invalid(format!("unknown variant `{name}` (known: {})", VARIANTS.join(", ")))
+        })
+    }
+
     pub fn variant(name: &str) -> Option<NetConfig> {
         let full = NetConfig::default();
         let no_fusion = NetConfig { fuse: [false; 4], ..full.clone() };

@@ -90,16 +90,14 @@ fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path)
     use crate::register::correspondences::correspondences;
     use crate::register::procrustes::weighted_procrustes;
     use crate::register::ransac::{corr_loss, mean_weighted_residual, ransac_with_subsets};
+    use crate::register::{depth_mask, matched_points};
     let f = rec.get("final.pcs_F").ok_or_else(|| Error::format(io_path, "the network recorded no features"))?;
     let err = to_err(io_path);
     let view = |v: usize| -> Result<Vec<f32>> { f.get(v).and_then(|t| t.flatten_all()?.to_vec1()).map_err(&err) };
     let pts = |v: usize| io.points(&format!("batch.points_img_{v}"));
     let (p0, p1) = (pts(0)?, pts(1)?);
-    let valid = |p: &[[f32; 3]]| p.iter().map(|q| q[2] != 0.0).collect::<Vec<_>>();
-    let m = correspondences(&view(0)?, &view(1)?, super::net::FEAT_DIM, &valid(&p0), &valid(&p1), 200);
-    let pick =
-        |p: &[[f32; 3]], idx: &[u32]| -> Vec<[f64; 3]> { idx.iter().map(|&i| p[i as usize].map(f64::from)).collect() };
-    let (p, q) = (pick(&p0, &m.idx0), pick(&p1, &m.idx1));
+    let m = correspondences(&view(0)?, &view(1)?, super::net::FEAT_DIM, &depth_mask(&p0), &depth_mask(&p1), 200);
+    let (p, q) = (matched_points(&p0, &m.idx0), matched_points(&p1, &m.idx1));
     let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
     let sub = io.i64("align.subsets")?;
     let width = sub.shape.last().copied().unwrap_or(1);
@@ -169,25 +167,34 @@ fn compare(name: &str, got: &Tensor, want: &crate::io::tensors::Tensor<f64>) -> 
 pub fn check_case(dir: &Path, case: &str) -> Result<Vec<Diff>> {
     let io_path = dir.join(format!("{case}_io.safetensors"));
     let io = TensorFile::open(&io_path)?;
-    if !io.contains("input.rgb_0") {
+    if !is_forward_case(&io) {
         return Err(Error::format(&io_path, "no `input.rgb_0`: not a forward case (an overlay?)"));
     }
+    check_opened(dir, case, &io)
+}
+
+/// Overlays (train48_io) add tensors to another case and hold no inputs of their own.
+fn is_forward_case(io: &TensorFile) -> bool {
+    io.contains("input.rgb_0")
+}
+
+fn check_opened(dir: &Path, case: &str, io: &TensorFile) -> Result<Vec<Diff>> {
+    let io_path = io.path().to_owned();
     let weights = weights_path(dir);
-    let mut files = vec![io_path.clone()];
+    let mut extras = Vec::new();
     for extra in ["stages", "detail"] {
         let p = dir.join(format!("{case}_{extra}.safetensors"));
         if p.exists() {
-            files.push(p);
+            extras.push(TensorFile::open(&p)?);
         }
     }
-    let mut eval = run_case(&weights, &io, &io_path, BnMode::Eval)?;
-    let mut batch_bn = run_case(&weights, &io, &io_path, BnMode::Batch)?;
+    let mut eval = run_case(&weights, io, &io_path, BnMode::Eval)?;
+    let mut batch_bn = run_case(&weights, io, &io_path, BnMode::Batch)?;
     for rec in [&mut eval, &mut batch_bn] {
-        register(rec, &io, &io_path)?;
+        register(rec, io, &io_path)?;
     }
     let mut out = Vec::new();
-    for p in &files {
-        let f = TensorFile::open(p)?;
+    for f in std::iter::once(io).chain(&extras) {
         for name in f.names() {
             let (rec, key) = match name.strip_prefix("trainbn.") {
                 Some(rest) => (&batch_bn, rest),
@@ -196,7 +203,7 @@ pub fn check_case(dir: &Path, case: &str) -> Result<Vec<Diff>> {
             if key == "corr.idx_0" {
                 let prefix = &name[..name.len() - key.len()];
                 let pairs = format!("{prefix}{MATCHED_PAIRS}");
-                if let Some(d) = rec.get(MATCHED_PAIRS).map(|t| missing_pairs(&pairs, t, &f, prefix)).transpose()? {
+                if let Some(d) = rec.get(MATCHED_PAIRS).map(|t| missing_pairs(&pairs, t, f, prefix)).transpose()? {
                     out.extend(d);
                 }
                 continue;
@@ -226,11 +233,11 @@ pub fn check_dir(dir: &Path, tol: f64) -> Result<(String, usize)> {
     let mut checked = 0;
     for case in cases(dir)? {
         let io = TensorFile::open(&dir.join(format!("{case}_io.safetensors")))?;
-        if !io.contains("input.rgb_0") {
+        if !is_forward_case(&io) {
             writeln!(out, "{case}: skipped (no inputs: an overlay of another case)").unwrap();
             continue;
         }
-        let diffs = check_case(dir, &case)?;
+        let diffs = check_opened(dir, &case, &io)?;
         writeln!(out, "{case}: {} tensors", diffs.len()).unwrap();
         for d in &diffs {
             let ok = d.rel <= tol;

@@ -114,7 +114,7 @@ pub fn bench_features(runs: usize) -> Result<String> {
     let net = PointMbf::new(&NetConfig::default(), &Params::seeded(1).var_builder(DType::F32))
         .map_err(|e| Error::Invalid(e.to_string()))?;
     let batch = NetBatch::from_frames(&[&frames[0], &frames[1]])?;
-    let ctx = Ctx::profiling(BnMode::Eval);
+    let ctx = Ctx::inference(BnMode::Eval).profiled();
     net.forward(&batch, &ctx).map_err(|e| Error::Invalid(e.to_string()))?;
     let mut stages = ctx.stages();
     stages.sort_by(|a, b| b.1.total_cmp(&a.1));

@@ -47,11 +47,6 @@ impl Ctx {
         Ctx { record: Some(RefCell::new(BTreeMap::new())), ..Ctx::inference(bn) }
     }
 
-    /// Inference that notes when each stage ends (`bench features`).
-    pub fn profiling(bn: BnMode) -> Self {
-        Ctx::inference(bn).profiled()
-    }
-
     /// The same context, also noting when each stage ends and the heap then (`bench`).
     pub fn profiled(self) -> Self {
         let start = vec![("start".to_string(), std::time::Instant::now(), crate::alloc::live())];

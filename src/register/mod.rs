@@ -18,6 +18,17 @@ pub struct Matches {
     pub weight: Vec<f32>,
 }
 
+/// Per pixel: whether it has depth (pixel points of holes are (0, 0, 0)); the masks the
+/// correspondences take.
+pub fn depth_mask(pixels: &[[f32; 3]]) -> Vec<bool> {
+    pixels.iter().map(|p| p[2] != 0.0).collect()
+}
+
+/// The pixel points of matched indices, in f64 for the pose fit.
+pub fn matched_points(pixels: &[[f32; 3]], idx: &[u32]) -> Vec<[f64; 3]> {
+    idx.iter().map(|&i| pixels[i as usize].map(f64::from)).collect()
+}
+
 /// A registration result.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Estimate {

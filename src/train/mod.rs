@@ -91,13 +91,7 @@ pub struct TrainSummary {
 }
 
 fn net_config(cfg: &TrainConfig) -> Result<NetConfig> {
-    let mut net = NetConfig::variant(&cfg.variant).ok_or_else(|| {
-        Error::Invalid(format!(
-            "unknown variant `{}` (known: {})",
-            cfg.variant,
-            crate::model::config::VARIANTS.join(", ")
-        ))
-    })?;
+    let mut net = NetConfig::named(&cfg.variant)?;
     net.k_v2g = Some(cfg.k_v2g);
     Ok(net)
 }
@@ -247,8 +241,10 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
 fn memory_profile(stages: &[(String, f64, isize)], kept: usize, peak: usize) -> String {
     const MB: f64 = 1e6;
     let Some(net) = stages.last() else { return String::new() };
-    let mut growth: Vec<(&str, isize)> =
-        stages.iter().scan(0, |prev, (name, _, live)| Some((name.as_str(), live - std::mem::replace(prev, *live)))).collect();
+    let mut growth: Vec<(&str, isize)> = stages
+        .iter()
+        .scan(0, |prev, (name, _, live)| Some((name.as_str(), live - std::mem::replace(prev, *live))))
+        .collect();
     growth.sort_by_key(|g| -g.1);
     let top: Vec<String> = growth.iter().take(10).map(|(n, b)| format!("{n} {:.0}", *b as f64 / MB)).collect();
     format!(

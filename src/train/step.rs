@@ -7,15 +7,16 @@ use crate::model::net::FEAT_DIM;
 use crate::prep::frame::PreparedFrame;
 use crate::register::diff::{align_t, ratio_weights_t, MatchPlan};
 use crate::register::ransac::{draw_subsets, RansacConfig};
+use crate::register::{depth_mask, matched_points};
+use crate::render::loss::{depth_loss, rgb_loss};
+use crate::render::{points_to_ndc, render, transform_points, RenderConfig};
+use candle_core::{DType, Device, Result, Tensor};
 
 /// Training subsets drawn from `seed` (train.py: 10 of 80).
 pub fn seeded_subsets(cfg: &LossConfig, seed: u64) -> impl FnOnce(usize) -> Vec<Vec<usize>> {
     let rc = RansacConfig { hypotheses: cfg.hypotheses, subset_size: cfg.subset, seed, refine: None };
     move |n| draw_subsets(n, &rc)
 }
-use crate::render::loss::{depth_loss, rgb_loss};
-use crate::render::{points_to_ndc, render, transform_points, RenderConfig};
-use candle_core::{DType, Device, Result, Tensor};
 
 /// Loss weights and the training alignment (reference.md 5-7).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -111,13 +112,13 @@ pub fn pair_loss(
     draw: impl FnOnce(usize) -> Vec<Vec<usize>>,
 ) -> Result<(Tensor, Terms)> {
     let (a, b) = (View::new(v0)?, View::new(v1)?);
-    let valid = |f: &PreparedFrame| f.img_pts[0].iter().map(|q| q[2] != 0.0).collect::<Vec<_>>();
     let d0: Vec<f32> = f0.detach().flatten_all()?.to_vec1()?;
     let d1: Vec<f32> = f1.detach().flatten_all()?.to_vec1()?;
-    let (m, plan) = MatchPlan::search(&d0, &d1, FEAT_DIM, &valid(v0), &valid(v1), cfg.matches)?;
+    let (px0, px1) = (&v0.img_pts[0], &v1.img_pts[0]);
+    let (m, plan) = MatchPlan::search(&d0, &d1, FEAT_DIM, &depth_mask(px0), &depth_mask(px1), cfg.matches)?;
     let w = ratio_weights_t(f0, f1, &plan)?.to_dtype(DType::F64)?;
     let pick = |f: &PreparedFrame, idx: &[u32]| -> Result<Tensor> {
-        let v: Vec<f64> = idx.iter().flat_map(|&i| f.img_pts[0][i as usize].map(f64::from)).collect();
+        let v: Vec<f64> = matched_points(&f.img_pts[0], idx).into_iter().flatten().collect();
         Tensor::from_vec(v, (idx.len(), 3), &Device::Cpu)
     };
     let (p, q) = (pick(v0, &m.idx0)?, pick(v1, &m.idx1)?);
