@@ -57,3 +57,16 @@ pub fn peak() -> usize {
 pub fn reset_peak() {
     PEAK.store(live(), Relaxed);
 }
+
+/// Keeps freed memory in the process (glibc): prepare allocates and frees several MB per
+/// frame, and returning it to the kernel each time cost ~10 % of its CPU in page faults
+/// and zeroing. Blocks up to 32 MB (glibc's largest mmap threshold) then come from the
+/// heap, which is trimmed only when 512 MB lie free at its top.
+pub fn retain_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters (under glibc's own lock).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}

@@ -54,6 +54,7 @@ fn bench_prepare(frames: usize) -> Result<String> {
         ..Default::default()
     };
     crate::pairs::run(&dir, &work, &opts.pairs)?;
+    crate::alloc::retain_freed_memory();
     let t = Instant::now();
     let s = crate::prep::run::run(&dir, &work, &opts)?;
     let whole = s.frames_written as f64 / t.elapsed().as_secs_f64();
@@ -63,10 +64,16 @@ fn bench_prepare(frames: usize) -> Result<String> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
     let steps = pool.install(|| -> Result<Vec<(&str, f64)>> {
         let mut out = Vec::new();
+        // The fastest of 5: this VM's neighbours make single runs vary 2-3x.
         let mut time = |name, f: &mut dyn FnMut()| {
-            let t = Instant::now();
-            f();
-            out.push((name, t.elapsed().as_secs_f64() * 1e3));
+            let best = (0..5)
+                .map(|_| {
+                    let t = Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .fold(f64::INFINITY, f64::min);
+            out.push((name, best));
         };
         let mut loaded = None;
         time("decode colour + depth", &mut || loaded = Some(load::load_frame(&recs[0])));
@@ -116,6 +123,9 @@ fn bench_prepare(frames: usize) -> Result<String> {
                 std::hint::black_box(neighbors::knn_within(&img[l], &pts[l], r[l], cfg.k_v2g));
             }
         });
+        time("level-0 conv + p2i + i2p, one search", &mut || {
+            std::hint::black_box(neighbors::pixel_level_tables(&img[0], &pts[0], r[0], cfg.limits[0], cfg.k_v2g));
+        });
         time("prepare_frame (all steps, no I/O)", &mut || {
             std::hint::black_box(frame::prepare_frame(&recs[0], &loaded, &cfg));
         });
@@ -123,7 +133,7 @@ fn bench_prepare(frames: usize) -> Result<String> {
     })?;
     std::fs::remove_dir_all(&dir).ok();
     let mut text = format!(
-        "bench prepare: {} frames 640x480 -> shards, {} threads: {:.1} frames/s (train limits {:?})\n  one frame, one thread:",
+        "bench prepare: {} frames 640x480 -> shards, {} threads: {:.1} frames/s (train limits {:?})\n  one frame, one thread, fastest of 5:",
         s.frames_written,
         rayon::current_num_threads(),
         whole,

@@ -326,6 +326,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     keep_negative_depth,
                     ..PrepareOptions::default()
                 };
+                mbf_pipe::alloc::retain_freed_memory();
                 let s = prep::run::run(&root, &out, &opts)?;
                 println!("{}", mbf_pipe::pipeline::describe_prepare(&s, &out));
             }

@@ -2,7 +2,7 @@
 //! [`PreparedFrame`]): 128x128 RGB and completed depth, K, the image point pyramid,
 //! the geometric point levels and every neighbour / cross-modal index table.
 
-use super::neighbors::{knn_within, radius_counts, radius_table, IndexTable};
+use super::neighbors::{knn_within, pixel_level_tables, radius_counts, radius_table, IndexTable};
 use super::{grid, pyramid, resize};
 use crate::depth::{complete_depth, CompletionConfig};
 use crate::geom::{Intrinsics, Pose};
@@ -152,13 +152,21 @@ pub fn tables(pts: &[Vec<[f32; 3]>], img_pts: &[Vec<[f32; 3]>], cfg: &PrepConfig
     let mut t = Tables { conv: Vec::new(), pool: Vec::new(), up: Vec::new(), p2i: Vec::new(), i2p: Vec::new() };
     for l in 0..LEVELS {
         let r = cfg.radii[l];
-        t.conv.push(radius_table(&pts[l], &pts[l], r, cfg.limits[l]).0);
+        let fused = if l == 0 { pixel_level_tables(&img_pts[0], &pts[0], r, cfg.limits[0], cfg.k_v2g) } else { None };
+        let (conv, p2i, i2p) = fused.unwrap_or_else(|| {
+            (
+                radius_table(&pts[l], &pts[l], r, cfg.limits[l]).0,
+                knn_within(&pts[l], &img_pts[l], r, 1),
+                knn_within(&img_pts[l], &pts[l], r, cfg.k_v2g),
+            )
+        });
+        t.conv.push(conv);
+        t.p2i.push(p2i);
+        t.i2p.push(i2p);
         if l + 1 < LEVELS {
             t.pool.push(radius_table(&pts[l], &pts[l + 1], r, cfg.limits[l]).0);
             t.up.push(knn_within(&pts[l + 1], &pts[l], 2.0 * r, 1));
         }
-        t.p2i.push(knn_within(&pts[l], &img_pts[l], r, 1));
-        t.i2p.push(knn_within(&img_pts[l], &pts[l], r, cfg.k_v2g));
     }
     t
 }

@@ -31,10 +31,12 @@ pub struct CellGrid {
     cell: f32,
     origin: [f32; 3],
     dims: [usize; 3],
-    /// Cell c holds sorted[start[c]..start[c + 1]].
+    /// Cell c holds entries start[c]..start[c + 1] of the arrays below.
     start: Vec<u32>,
-    /// (support point, support index), in cell order then index order.
-    sorted: Vec<([f32; 3], u32)>,
+    /// Support coordinates (one array per axis, so a run's distances vectorise) and
+    /// indices, in cell order then index order.
+    xyz: [Vec<f32>; 3],
+    ids: Vec<u32>,
 }
 
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
@@ -60,7 +62,7 @@ impl CellGrid {
         let extent = (0..3).map(|c| mx[c] - mn[c]).fold(0.0f32, f32::max);
         let cell = (r / SUB).max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
         let dims: [usize; 3] = std::array::from_fn(|c| ((mx[c] - mn[c]) / cell) as usize + 1);
-        let mut g = CellGrid { cell, origin: mn, dims, start: Vec::new(), sorted: Vec::new() };
+        let mut g = CellGrid { cell, origin: mn, dims, start: Vec::new(), xyz: Default::default(), ids: Vec::new() };
         let n_cells = dims[0] * dims[1] * dims[2];
         let cells: Vec<usize> = points.iter().map(|p| g.cell_of(p)).collect();
         let mut start = vec![0u32; n_cells + 1];
@@ -71,13 +73,17 @@ impl CellGrid {
             start[c + 1] += start[c];
         }
         let mut fill = start.clone();
-        let mut sorted = vec![([0.0; 3], 0u32); points.len()];
+        let mut xyz = [vec![0.0; points.len()], vec![0.0; points.len()], vec![0.0; points.len()]];
+        let mut ids = vec![0u32; points.len()];
         for (i, (&c, p)) in cells.iter().zip(points).enumerate() {
-            sorted[fill[c] as usize] = (*p, i as u32);
+            let at = fill[c] as usize;
+            (0..3).for_each(|a| xyz[a][at] = p[a]);
+            ids[at] = i as u32;
             fill[c] += 1;
         }
         g.start = start;
-        g.sorted = sorted;
+        g.xyz = xyz;
+        g.ids = ids;
         g
     }
 
@@ -97,12 +103,23 @@ impl CellGrid {
             q,
             r,
             |_| r2 * (1.0 + MARGIN),
-            |key, dist| {
-                if dist < r2 {
-                    out.push(key);
+            |a, b| {
+                // Branch-free compaction: about half the candidates are kept, at random.
+                let mut n = out.len();
+                out.resize(n + (b - a), 0);
+                for j in a..b {
+                    let dist = self.dist2(j, q);
+                    out[n] = key(dist, self.ids[j]);
+                    n += (dist < r2) as usize;
                 }
+                out.truncate(n);
             },
         );
+    }
+
+    fn dist2(&self, j: usize, q: &[f32; 3]) -> f32 {
+        let (dx, dy, dz) = (self.xyz[0][j] - q[0], self.xyz[1][j] - q[1], self.xyz[2][j] - q[2]);
+        dx * dx + dy * dy + dz * dz
     }
 
     /// The packed key of the nearest support strictly within r. Rows are visited own row
@@ -119,18 +136,22 @@ impl CellGrid {
                 f32::from_bits((b >> 32) as u32) * (1.0 + MARGIN) + f32::MIN_POSITIVE
             }
         };
-        self.scan(q, r, bound, |key, dist| {
-            if dist < r2 && key < best.get() {
-                best.set(key);
+        self.scan(q, r, bound, |a, b| {
+            for j in a..b {
+                let dist = self.dist2(j, q);
+                let k = key(dist, self.ids[j]);
+                if dist < r2 && k < best.get() {
+                    best.set(k);
+                }
             }
         });
         (best.get() != u64::MAX).then(|| best.get())
     }
 
-    /// Calls `visit(key, dist)` for the supports of every (y, z) cell row whose squared
-    /// gap to q is below `bound(())` (re-evaluated per row), the query's own row first;
-    /// x is limited to the cells overlapping [q - r, q + r].
-    fn scan(&self, q: &[f32; 3], r: f32, bound: impl Fn(()) -> f32, mut visit: impl FnMut(u64, f32)) {
+    /// Calls `visit(a, b)` with the run of supports of every (y, z) cell row whose
+    /// squared gap to q is below `bound(())` (re-evaluated per row), the query's own row
+    /// first; x is limited to the cells overlapping [q - r, q + r].
+    fn scan(&self, q: &[f32; 3], r: f32, bound: impl Fn(()) -> f32, mut visit: impl FnMut(usize, usize)) {
         let d = self.dims.map(|x| x as isize);
         // Cell ranges overlapping [q - r, q + r] per axis (clamped to the grid), with a
         // margin far above f32 rounding so that no support within r is skipped.
@@ -158,14 +179,14 @@ impl CellGrid {
                 continue;
             }
             let row = (d[0] * (y + d[1] * z)) as usize;
-            let (a, b) = (self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
-            for (s, idx) in &self.sorted[a..b] {
-                let (dx, dy, dz) = (s[0] - q[0], s[1] - q[1], s[2] - q[2]);
-                let dist = dx * dx + dy * dy + dz * dz;
-                visit(((dist.to_bits() as u64) << 32) | *idx as u64, dist);
-            }
+            visit(self.start[row + x0 as usize] as usize, self.start[row + x1 as usize + 1] as usize);
         }
     }
+}
+
+/// (distance bits, index): positive f32 bits order like the values.
+fn key(dist: f32, idx: u32) -> u64 {
+    ((dist.to_bits() as u64) << 32) | idx as u64
 }
 
 /// Margin far above f32 rounding in the cell bounds: no support within r is skipped.
@@ -228,11 +249,7 @@ pub fn radius_table(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, limit: 
     let width = counts.iter().copied().max().unwrap_or(0) as usize;
     let width = width.min(keep);
     let shadow = supports.len() as i32;
-    let idx = if width == keep {
-        idx
-    } else {
-        idx.chunks(keep.max(1)).flat_map(|row| row[..width].iter().copied()).collect()
-    };
+    let idx = if width == keep { idx } else { narrow(&idx, keep, width, |i| i) };
     (IndexTable { width, shadow, idx }, counts)
 }
 
@@ -252,6 +269,62 @@ pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize)
     // As the reference's collate: the table is as wide as the largest neighbourhood (at
     // most k), so a row that fills it has no shadow entry to join a max.
     radius_table(supports, queries, r, k).0
+}
+
+/// A `keep`-wide table cut to its first `width` columns, entries mapped by `map`.
+fn narrow(idx: &[i32], keep: usize, width: usize, map: impl Fn(i32) -> i32) -> Vec<i32> {
+    idx.chunks(keep.max(1)).flat_map(|row| row[..width].iter().map(|&i| map(i))).collect()
+}
+
+/// The level-0 conv (`limit`), p2i and i2p (`k`) tables from one search, when the
+/// level-0 cloud is exactly the image's non-hole pixels in pixel order (3DMatch): then
+/// an image point within r of a level-0 point is that level-0 point's pixel, so all
+/// three tables are cuts of the conv search (same f32 distances, and the pixel map keeps
+/// index order, hence tie order). None when that does not hold exactly — level 0 is
+/// not the pixels (ScanNet's voxels), a dropped pixel is not at the origin, or the
+/// origin lies within r of a point — and the caller searches separately.
+pub fn pixel_level_tables(
+    img: &[[f32; 3]],
+    pts: &[[f32; 3]],
+    r: f32,
+    limit: usize,
+    k: usize,
+) -> Option<(IndexTable, IndexTable, IndexTable)> {
+    let mut pixel_of = Vec::with_capacity(pts.len());
+    let mut level_of = vec![-1i32; img.len()];
+    for (i, p) in img.iter().enumerate() {
+        if p.iter().all(|&c| c != 0.0) {
+            if pts.get(pixel_of.len()) != Some(p) {
+                return None;
+            }
+            level_of[i] = pixel_of.len() as i32;
+            pixel_of.push(i as i32);
+        } else if p.iter().any(|&c| c != 0.0) {
+            return None;
+        }
+    }
+    let near_origin = pts.iter().any(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < r * r * (1.0 + MARGIN));
+    if pixel_of.len() != pts.len() || pts.is_empty() || near_origin || limit.max(k) == 0 {
+        return None;
+    }
+    let keep = limit.max(k).min(pts.len());
+    let (idx, counts) = search(pts, pts, r, keep);
+    let most = counts.iter().copied().max().unwrap_or(0) as usize;
+    let (n, shadow_img) = (pts.len() as i32, img.len() as i32);
+    let (wc, wi) = (limit.min(most).min(keep), k.min(most).min(keep));
+    let conv = IndexTable { width: wc, shadow: n, idx: narrow(&idx, keep, wc, |i| i) };
+    let i2p = IndexTable {
+        width: wi,
+        shadow: shadow_img,
+        idx: narrow(&idx, keep, wi, |i| if i == n { shadow_img } else { pixel_of[i as usize] }),
+    };
+    // A point's own pixel: its nearest level-0 point is its conv row's first entry.
+    let p2i = IndexTable {
+        width: 1,
+        shadow: n,
+        idx: level_of.iter().map(|&j| if j < 0 { n } else { idx[j as usize * keep] }).collect(),
+    };
+    Some((conv, p2i, i2p))
 }
 
 #[cfg(test)]
@@ -299,5 +372,35 @@ mod tests {
         // The table is only as wide as the largest neighbourhood.
         let (narrow, _) = radius_table(&pts[3..6], &pts[3..6], 0.015, 30);
         assert_eq!(narrow.width, 3, "the middle point: itself and two at 1 cm");
+    }
+
+    #[test]
+    fn pixel_level_tables_equal_the_three_separate_searches() {
+        // A 30x30 pixel-like cloud on a tilted plane, quantised so that ties occur, with holes.
+        let mut img = Vec::new();
+        for v in 0..30 {
+            for u in 0..30 {
+                let hole = (u * 7 + v * 3) % 11 == 0;
+                let z = 1.0 + ((u + 2 * v) / 4) as f32 * 0.004;
+                img.push(if hole { [0.0; 3] } else { [(u as f32 - 14.5) * 0.01 * z, (v as f32 - 14.5) * 0.01 * z, z] });
+            }
+        }
+        let pts: Vec<[f32; 3]> = img.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect();
+        let (r, limit, k) = (0.035, 20, 9);
+        let (conv, p2i, i2p) = pixel_level_tables(&img, &pts, r, limit, k).expect("level 0 is the pixels");
+        assert_eq!(conv, radius_table(&pts, &pts, r, limit).0);
+        assert_eq!(p2i, knn_within(&pts, &img, r, 1));
+        assert_eq!(i2p, knn_within(&img, &pts, r, k));
+        assert!(conv.width == limit && i2p.width == k && p2i.idx.contains(&(pts.len() as i32)));
+        // Not exact, so not taken: a dropped pixel away from the origin (x = 0 exactly),
+        // a point within r of the origin (holes would be its neighbours), other points.
+        let mut on_axis = img.clone();
+        on_axis[31] = [0.0, 0.2, 1.0];
+        assert!(pixel_level_tables(&on_axis, &pts, r, limit, k).is_none());
+        let mut close = img.clone();
+        close[31] = [0.01, 0.01, 0.02];
+        let close_pts: Vec<[f32; 3]> = close.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect();
+        assert!(pixel_level_tables(&close, &close_pts, r, limit, k).is_none());
+        assert!(pixel_level_tables(&img, &pts[1..], r, limit, k).is_none());
     }
 }

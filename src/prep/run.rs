@@ -311,15 +311,16 @@ fn write_unit(
     let mut writer: Option<StreamingWriter> = None;
     let mut done = Vec::new();
     let mut rejects = Vec::new();
-    let mut pending: Option<arrow::record_batch::RecordBatch> = None;
-    let write = |w: &mut Option<StreamingWriter>, batch: arrow::record_batch::RecordBatch| -> Result<()> {
+    let mut pending: Option<Vec<super::frame::PreparedFrame>> = None;
+    let write = |w: &mut Option<StreamingWriter>, frames: Vec<super::frame::PreparedFrame>| -> Result<()> {
+        let batch = shard::to_batch(&frames)?;
         if w.is_none() {
             *w = Some(StreamingWriter::create(&path, batch.schema(), row_group)?);
         }
         w.as_mut().expect("created").write(&batch)
     };
     for chunk in u.rows.chunks(row_group.max(1)) {
-        // Compression of the previous row group overlaps the next group's compute.
+        // Encoding of the previous row group overlaps the next group's compute.
         let (results, wrote) = rayon::join(
             || -> Vec<_> {
                 chunk
@@ -342,8 +343,8 @@ fn write_unit(
             }
         }
         if !ok.is_empty() {
-            pending = Some(shard::to_batch(&ok)?);
-            done.extend(ok.into_iter().map(|p| (p.scene, p.sequence, p.frame_id)));
+            done.extend(ok.iter().map(|p| (p.scene.clone(), p.sequence.clone(), p.frame_id)));
+            pending = Some(ok);
         }
     }
     if let Some(b) = pending {
