@@ -42,6 +42,54 @@ fn synth_scene(frames: usize) -> Result<std::path::PathBuf> {
     Ok(dir)
 }
 
+/// This process's CPU time and the machine's stolen and total CPU time (Linux; zeros
+/// elsewhere): on a shared VM the wall-clock rate alone says little.
+struct CpuClock {
+    process_s: f64,
+    steal_s: f64,
+    total_s: f64,
+}
+
+impl CpuClock {
+    fn now() -> CpuClock {
+        let process_s = std::fs::read_to_string("/proc/self/stat")
+            .ok()
+            .and_then(|t| {
+                // utime and stime: fields 14 and 15, counted after the parenthesised name.
+                let rest = t.rsplit_once(')')?.1;
+                let f: Vec<f64> = rest.split_whitespace().skip(11).take(2).map(|x| x.parse().unwrap_or(0.0)).collect();
+                Some(f.iter().sum::<f64>() / TICKS)
+            })
+            .unwrap_or(0.0);
+        let cpu: Vec<f64> = std::fs::read_to_string("/proc/stat")
+            .ok()
+            .and_then(|t| {
+                t.lines().next().map(|l| l.split_whitespace().skip(1).map(|x| x.parse().unwrap_or(0.0)).collect())
+            })
+            .unwrap_or_default();
+        CpuClock {
+            process_s,
+            steal_s: cpu.get(7).copied().unwrap_or(0.0) / TICKS,
+            total_s: cpu.iter().sum::<f64>() / TICKS,
+        }
+    }
+
+    fn since(&self, before: &CpuClock) -> CpuClock {
+        CpuClock {
+            process_s: self.process_s - before.process_s,
+            steal_s: self.steal_s - before.steal_s,
+            total_s: self.total_s - before.total_s,
+        }
+    }
+
+    fn steal_fraction(&self) -> f64 {
+        self.steal_s / self.total_s.max(1e-9)
+    }
+}
+
+/// Linux's USER_HZ, the unit of /proc/stat and /proc/self/stat.
+const TICKS: f64 = 100.0;
+
 fn bench_prepare(frames: usize) -> Result<String> {
     use crate::prep::{frame, grid, neighbors, pyramid, resize};
     let dir = synth_scene(frames)?;
@@ -55,9 +103,10 @@ fn bench_prepare(frames: usize) -> Result<String> {
     };
     crate::pairs::run(&dir, &work, &opts.pairs)?;
     crate::alloc::retain_freed_memory();
-    let t = Instant::now();
+    let (t, before) = (Instant::now(), CpuClock::now());
     let s = crate::prep::run::run(&dir, &work, &opts)?;
     let whole = s.frames_written as f64 / t.elapsed().as_secs_f64();
+    let used = CpuClock::now().since(&before);
     // One frame's steps on one thread.
     let recs = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
     let cfg = frame::PrepConfig::for_dataset(recs[0].dataset);
@@ -126,18 +175,35 @@ fn bench_prepare(frames: usize) -> Result<String> {
         time("level-0 conv + p2i + i2p, one search", &mut || {
             std::hint::black_box(neighbors::pixel_level_tables(&img[0], &pts[0], r[0], cfg.limits[0], cfg.k_v2g));
         });
+        let mut prepared = None;
         time("prepare_frame (all steps, no I/O)", &mut || {
-            std::hint::black_box(frame::prepare_frame(&recs[0], &loaded, &cfg));
+            prepared = Some(frame::prepare_frame(&recs[0], &loaded, &cfg));
         });
+        let group = vec![prepared.expect("ran"); 8];
+        let file = dir.join("encode.parquet");
+        let mut encode = None;
+        time("Arrow + Parquet encoding (group of 8)", &mut || {
+            encode =
+                Some(crate::prep::shard::to_batch(&group).and_then(|b| crate::io::parquet::write_table(&file, &b, 8)));
+        });
+        encode.expect("ran")?;
+        if let Some(last) = out.last_mut() {
+            last.1 /= 8.0;
+        }
         Ok(out)
     })?;
     std::fs::remove_dir_all(&dir).ok();
+    let n = s.frames_written as f64;
     let mut text = format!(
-        "bench prepare: {} frames 640x480 -> shards, {} threads: {:.1} frames/s (train limits {:?})\n  one frame, one thread, fastest of 5:",
+        "bench prepare: {} frames 640x480 -> shards, {} threads: {:.1} frames/s (train limits {:?})\n  \
+         process CPU {:.1} ms/frame; the VM lost {:.0} % of its CPU time to steal meanwhile\n  \
+         one frame, one thread, fastest of 5 (encoding per frame):",
         s.frames_written,
         rayon::current_num_threads(),
         whole,
-        s.settings.get("train/3dmatch").map(|c| c.limits)
+        s.settings.get("train/3dmatch").map(|c| c.limits),
+        used.process_s * 1e3 / n.max(1.0),
+        used.steal_fraction() * 100.0,
     );
     for (name, ms) in steps {
         text.push_str(&format!("\n    {name:<36} {ms:8.2} ms"));

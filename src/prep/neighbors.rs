@@ -37,6 +37,8 @@ pub struct CellGrid {
     /// indices, in cell order then index order.
     xyz: [Vec<f32>; 3],
     ids: Vec<u32>,
+    /// AVX-512F detected at run time (the compaction kernel).
+    avx512: bool,
 }
 
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
@@ -62,7 +64,19 @@ impl CellGrid {
         let extent = (0..3).map(|c| mx[c] - mn[c]).fold(0.0f32, f32::max);
         let cell = (r / SUB).max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
         let dims: [usize; 3] = std::array::from_fn(|c| ((mx[c] - mn[c]) / cell) as usize + 1);
-        let mut g = CellGrid { cell, origin: mn, dims, start: Vec::new(), xyz: Default::default(), ids: Vec::new() };
+        let mut g = CellGrid {
+            cell,
+            origin: mn,
+            dims,
+            start: Vec::new(),
+            xyz: Default::default(),
+            ids: Vec::new(),
+            avx512: false,
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            g.avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        }
         let n_cells = dims[0] * dims[1] * dims[2];
         let cells: Vec<usize> = points.iter().map(|p| g.cell_of(p)).collect();
         let mut start = vec![0u32; n_cells + 1];
@@ -99,27 +113,21 @@ impl CellGrid {
     /// (distance, index).
     fn within(&self, q: &[f32; 3], r: f32, out: &mut Vec<u64>) {
         let r2 = r * r;
+        let [xs, ys, zs] = &self.xyz;
         self.scan(
             q,
             r,
             |_| r2 * (1.0 + MARGIN),
             |a, b| {
-                // Branch-free compaction: about half the candidates are kept, at random.
-                let mut n = out.len();
-                out.resize(n + (b - a), 0);
-                for j in a..b {
-                    let dist = self.dist2(j, q);
-                    out[n] = key(dist, self.ids[j]);
-                    n += (dist < r2) as usize;
+                let run = Run { xs: &xs[a..b], ys: &ys[a..b], zs: &zs[a..b], ids: &self.ids[a..b] };
+                #[cfg(target_arch = "x86_64")]
+                if self.avx512 {
+                    // SAFETY: `avx512` was set from runtime detection of AVX-512F.
+                    return unsafe { run.within_avx512(q, r2, out) };
                 }
-                out.truncate(n);
+                run.within(q, r2, out)
             },
         );
-    }
-
-    fn dist2(&self, j: usize, q: &[f32; 3]) -> f32 {
-        let (dx, dy, dz) = (self.xyz[0][j] - q[0], self.xyz[1][j] - q[1], self.xyz[2][j] - q[2]);
-        dx * dx + dy * dy + dz * dz
     }
 
     /// The packed key of the nearest support strictly within r. Rows are visited own row
@@ -136,14 +144,15 @@ impl CellGrid {
                 f32::from_bits((b >> 32) as u32) * (1.0 + MARGIN) + f32::MIN_POSITIVE
             }
         };
+        let [xs, ys, zs] = &self.xyz;
         self.scan(q, r, bound, |a, b| {
-            for j in a..b {
-                let dist = self.dist2(j, q);
-                let k = key(dist, self.ids[j]);
-                if dist < r2 && k < best.get() {
-                    best.set(k);
-                }
+            let run = Run { xs: &xs[a..b], ys: &ys[a..b], zs: &zs[a..b], ids: &self.ids[a..b] };
+            #[cfg(target_arch = "x86_64")]
+            if self.avx512 {
+                // SAFETY: `avx512` was set from runtime detection of AVX-512F.
+                return best.set(best.get().min(unsafe { run.nearest_avx512(q, r2) }));
             }
+            best.set(best.get().min(run.nearest(q, r2)))
         });
         (best.get() != u64::MAX).then(|| best.get())
     }
@@ -184,6 +193,116 @@ impl CellGrid {
     }
 }
 
+/// One contiguous run of supports (a cell row's x range).
+struct Run<'a> {
+    xs: &'a [f32],
+    ys: &'a [f32],
+    zs: &'a [f32],
+    ids: &'a [u32],
+}
+
+impl Run<'_> {
+    /// Appends the key of every support with squared distance below r2, in run order.
+    fn within(&self, q: &[f32; 3], r2: f32, out: &mut Vec<u64>) {
+        // Branch-free compaction: about half the candidates are kept, at random.
+        let mut n = out.len();
+        out.resize(n + self.ids.len(), 0);
+        for (((&x, &y), &z), &id) in self.xs.iter().zip(self.ys).zip(self.zs).zip(self.ids) {
+            let (dx, dy, dz) = (x - q[0], y - q[1], z - q[2]);
+            let dist = dx * dx + dy * dy + dz * dz;
+            out[n] = key(dist, id);
+            n += (dist < r2) as usize;
+        }
+        out.truncate(n);
+    }
+
+    /// The smallest key with squared distance below r2 (u64::MAX if none).
+    fn nearest(&self, q: &[f32; 3], r2: f32) -> u64 {
+        let mut best = u64::MAX;
+        for (((&x, &y), &z), &id) in self.xs.iter().zip(self.ys).zip(self.zs).zip(self.ids) {
+            let (dx, dy, dz) = (x - q[0], y - q[1], z - q[2]);
+            let dist = dx * dx + dy * dy + dz * dz;
+            if dist < r2 {
+                best = best.min(key(dist, id));
+            }
+        }
+        best
+    }
+
+    /// Keys of supports j..j + 16 (lanes past the run masked off) as two halves of 8, and
+    /// the mask of those below r2 — the same f32 operations in the same order as the
+    /// scalar code (no FMA), so the same distances.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn keys16(&self, j: usize, q: &[f32; 3], r2: f32) -> ([std::arch::x86_64::__m512i; 2], u16) {
+        use std::arch::x86_64::*;
+        let n = self.ids.len();
+        assert!(j < n && self.xs.len() == n && self.ys.len() == n && self.zs.len() == n);
+        let m: __mmask16 = if n - j >= 16 { 0xffff } else { (1u16 << (n - j)) - 1 };
+        // SAFETY: the masked loads read only lanes j..min(j + 16, n), all in bounds.
+        let (x, y, z, id) = unsafe {
+            (
+                _mm512_maskz_loadu_ps(m, self.xs.as_ptr().add(j)),
+                _mm512_maskz_loadu_ps(m, self.ys.as_ptr().add(j)),
+                _mm512_maskz_loadu_ps(m, self.zs.as_ptr().add(j)),
+                _mm512_maskz_loadu_epi32(m, self.ids.as_ptr().add(j) as *const i32),
+            )
+        };
+        let (dx, dy, dz) = (
+            _mm512_sub_ps(x, _mm512_set1_ps(q[0])),
+            _mm512_sub_ps(y, _mm512_set1_ps(q[1])),
+            _mm512_sub_ps(z, _mm512_set1_ps(q[2])),
+        );
+        let d = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+        let keep = _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(m, d, _mm512_set1_ps(r2));
+        let bits = _mm512_castps_si512(d);
+        let join = |id8: __m256i, d8: __m256i| {
+            _mm512_or_si512(_mm512_slli_epi64::<32>(_mm512_cvtepu32_epi64(d8)), _mm512_cvtepu32_epi64(id8))
+        };
+        let lo = join(_mm512_castsi512_si256(id), _mm512_castsi512_si256(bits));
+        let hi = join(_mm512_extracti64x4_epi64::<1>(id), _mm512_extracti64x4_epi64::<1>(bits));
+        ([lo, hi], keep)
+    }
+
+    /// [`Run::within`] 16 supports at a time: the same keys, in some other order (callers sort).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn within_avx512(&self, q: &[f32; 3], r2: f32, out: &mut Vec<u64>) {
+        use std::arch::x86_64::*;
+        // Room for every key plus one full 8-key store past the last.
+        out.reserve(self.ids.len() + 8);
+        for j in (0..self.ids.len()).step_by(16) {
+            let (keys, keep) = self.keys16(j, q, r2);
+            for (half, keys) in keys.into_iter().enumerate() {
+                let k8 = (keep >> (8 * half)) as u8;
+                // SAFETY: the store writes 8 keys at len <= (length on entry) + j, inside
+                // the reserve; set_len covers only the keys compressed to the front.
+                unsafe {
+                    let at = out.as_mut_ptr().add(out.len()) as *mut __m512i;
+                    _mm512_storeu_si512(at, _mm512_maskz_compress_epi64(k8, keys));
+                    out.set_len(out.len() + k8.count_ones() as usize);
+                }
+            }
+        }
+    }
+
+    /// [`Run::nearest`] 16 supports at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn nearest_avx512(&self, q: &[f32; 3], r2: f32) -> u64 {
+        use std::arch::x86_64::*;
+        let mut best = u64::MAX;
+        for j in (0..self.ids.len()).step_by(16) {
+            let ([lo, hi], keep) = self.keys16(j, q, r2);
+            // Unselected lanes count as u64::MAX.
+            best = best
+                .min(_mm512_mask_reduce_min_epu64(keep as u8, lo))
+                .min(_mm512_mask_reduce_min_epu64((keep >> 8) as u8, hi));
+        }
+        best
+    }
+}
+
 /// (distance bits, index): positive f32 bits order like the values.
 fn key(dist: f32, idx: u32) -> u64 {
     ((dist.to_bits() as u64) << 32) | idx as u64
@@ -206,11 +325,8 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
                 buf.clear();
                 grid.within(q, r, buf);
                 let n = buf.len();
-                if n > keep {
-                    buf.select_nth_unstable(keep);
-                    buf.truncate(keep);
-                }
                 buf.sort_unstable();
+                buf.truncate(keep);
                 idx.extend(buf.iter().map(|&k| (k & 0xffff_ffff) as i32));
                 idx.extend(std::iter::repeat_n(shadow, keep - buf.len()));
                 counts.push(n as u32);
@@ -372,6 +488,36 @@ mod tests {
         // The table is only as wide as the largest neighbourhood.
         let (narrow, _) = radius_table(&pts[3..6], &pts[3..6], 0.015, 30);
         assert_eq!(narrow.width, 3, "the middle point: itself and two at 1 cm");
+    }
+
+    #[test]
+    fn avx512_compaction_keeps_the_same_keys() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let mut rng = crate::rng::Rng::new(3);
+            for n in [0usize, 1, 7, 15, 16, 17, 40, 100] {
+                let v = |rng: &mut crate::rng::Rng| (0..n).map(|_| rng.uniform() as f32).collect::<Vec<f32>>();
+                let (xs, ys, zs) = (v(&mut rng), v(&mut rng), v(&mut rng));
+                let ids: Vec<u32> = (0..n as u32).map(|i| i * 7 + 1).collect();
+                let run = Run { xs: &xs, ys: &ys, zs: &zs, ids: &ids };
+                let q = [0.5, 0.4, 0.6];
+                let (mut a, mut b) = (vec![9u64], vec![9u64]);
+                run.within(&q, 0.2, &mut a);
+                // SAFETY: AVX-512F was detected above.
+                unsafe { run.within_avx512(&q, 0.2, &mut b) };
+                assert_eq!(b[0], 9, "appended after what was there");
+                b.sort_unstable();
+                a.sort_unstable();
+                assert_eq!(a, b, "n = {n}");
+                // SAFETY: as above.
+                let nearest = unsafe { run.nearest_avx512(&q, 0.2) };
+                assert_eq!(nearest, run.nearest(&q, 0.2));
+                assert_eq!(nearest, a.get(1).copied().unwrap_or(u64::MAX), "n = {n}");
+                assert!(n < 40 || a.len() > 2, "some kept, n = {n}");
+            }
+            return;
+        }
+        eprintln!("skipped: no AVX-512F on this machine");
     }
 
     #[test]
