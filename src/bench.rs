@@ -16,6 +16,8 @@ pub enum Which {
     Corr,
     /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
     Features,
+    /// Heap of prepare's passes over a ScanNet-sized table (`--frames`, e.g. 2500000), metadata only.
+    PrepareMemory,
     /// One training step, batch 2 pairs of 128x128 views (8 does not fit 24 GiB), forward and
     /// backward, with the heap per network stage.
     Train,
@@ -25,6 +27,7 @@ pub fn run(which: Which, frames: usize) -> Result<String> {
     match which {
         Which::Ingest => bench_ingest(frames),
         Which::Prepare => bench_prepare(frames),
+        Which::PrepareMemory => bench_prepare_memory(frames),
         Which::Corr => Ok(format!(
             "bench corr: 16384 x 16384 32-d, both directions, top-200 each, {} threads: {:.1} ms (median of 5)",
             rayon::current_num_threads(),
@@ -209,6 +212,71 @@ fn bench_prepare(frames: usize) -> Result<String> {
         text.push_str(&format!("\n    {name:<36} {ms:8.2} ms"));
     }
     Ok(text)
+}
+
+/// Heap of prepare's streamed passes over a ScanNet-sized frame table and manifest
+/// (metadata only: `--shard 1/1000000` prepares one scene, whose files do not exist, so
+/// its frames become rejects). The tables are written first and freed before measuring.
+fn bench_prepare_memory(frames: usize) -> Result<String> {
+    use crate::ingest::{Dataset, FrameRecord, FrameSource};
+    const PER_SCENE: usize = 1700;
+    let dir = std::env::temp_dir().join(format!("mbf-bench-memory-{}", std::process::id()));
+    let work = dir.join("work");
+    let k = crate::geom::Intrinsics { fx: 577.6, fy: 578.7, cx: 318.9, cy: 242.7 };
+    {
+        let recs: Vec<FrameRecord> = (0..frames)
+            .map(|i| {
+                let scene = format!("scene{:04}_00", i / PER_SCENE);
+                let at = |kind: &str, ext: &str| {
+                    format!("/data/scannet/scans/{scene}/{kind}/{}.{ext}", i % PER_SCENE).into()
+                };
+                FrameRecord {
+                    dataset: Dataset::ScanNet,
+                    sequence: scene.clone(),
+                    frame_id: (i % PER_SCENE) as i64,
+                    source: FrameSource::Files {
+                        color: at("color", "jpg"),
+                        depth: at("depth", "png"),
+                        pose: at("pose", "txt"),
+                    },
+                    scene,
+                    color_k: k,
+                    depth_k: k,
+                    color_size: (1296, 968),
+                    depth_size: (640, 480),
+                    depth_scale: 1000.0,
+                    pose: crate::geom::Pose::identity(),
+                }
+            })
+            .collect();
+        ingest::table::write_frames(&work.join(ingest::FRAMES_FILE), &recs)?;
+        let rows: Vec<usize> = (0..frames).collect();
+        let pairs = crate::pairs::build_pairs(&recs, &rows, crate::pairs::Split::Train);
+        // Every frame used, as training pairs are; under `test`, whose limits need no
+        // calibration from (here missing) image files.
+        crate::pairs::table::write_manifest(&crate::pairs::manifest_path(&work, "test"), &pairs)?;
+    }
+    let opts = crate::prep::run::PrepareOptions {
+        splits: vec![crate::pairs::Split::Test],
+        shard: (0, 1_000_000),
+        ..Default::default()
+    };
+    let base = crate::alloc::live();
+    crate::alloc::reset_peak();
+    let t = Instant::now();
+    let s = crate::prep::run::run_on_manifests(&dir, &work, &opts, t)?;
+    let peak = crate::alloc::peak().saturating_sub(base);
+    std::fs::remove_dir_all(&dir).ok();
+    Ok(format!(
+        "bench prepare-memory: {frames} frames in {} scenes, {} files planned: heap peak {:.0} MB above the \
+         setup ({:.0} bytes per frame), {:.1} s (one scene prepared, {} rejects)",
+        frames.div_ceil(PER_SCENE),
+        s.files_total,
+        peak as f64 / 1e6,
+        peak as f64 / frames.max(1) as f64,
+        t.elapsed().as_secs_f64(),
+        s.rejects
+    ))
 }
 
 fn bench_ingest(frames: usize) -> Result<String> {

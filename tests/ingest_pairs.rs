@@ -48,6 +48,17 @@ fn synthetic_100_frames_give_the_reference_pair_counts_and_exact_relative_poses(
     let test = pairs::read_manifest(&work, "test").unwrap();
     let ids: Vec<_> = test.iter().map(|p| (p.frame0, p.frame1)).collect();
     assert_eq!(ids, vec![(20, 0), (40, 20), (60, 40)]);
+    // The same inputs again: nothing rebuilt. A changed split file: rebuilt.
+    let manifest = pairs::manifest_path(&work, "test");
+    let modified = || std::fs::metadata(&manifest).unwrap().modified().unwrap();
+    let before = modified();
+    let split = tmp.path().join("split-TEST.txt");
+    let again = pairs_with(&data, &work, Some(split.clone()));
+    assert_eq!((again.counts["test"], modified()), (3, before), "skipped");
+    std::fs::write(&split, "TRAIN, scene0000_00\n").unwrap();
+    let changed = pairs_with(&data, &work, Some(split));
+    assert_eq!((changed.counts["train"], changed.counts["test"]), (60, 0));
+    assert_ne!(modified(), before);
 }
 
 #[test]

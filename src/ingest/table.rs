@@ -49,7 +49,28 @@ pub fn write_frames(path: &Path, frames: &[FrameRecord]) -> Result<()> {
 }
 
 pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {
-    let t = read_table(path)?;
+    let mut out = Vec::new();
+    for batch in stream_frames(path)? {
+        out.extend(batch?);
+    }
+    Ok(out)
+}
+
+/// The frames of `frames.parquet` in row order, a batch at a time (bounded memory on
+/// datasets of millions of frames).
+pub fn stream_frames(path: &Path) -> Result<impl Iterator<Item = Result<Vec<FrameRecord>>>> {
+    let mut first = 0;
+    Ok(crate::io::parquet::read_batches(path, 8192)?.map(move |t| {
+        let t = t?;
+        let rows = frames_of(&t, first);
+        first += t.num_rows();
+        rows
+    }))
+}
+
+/// One batch's frames; `first` is its first row in the file (for messages).
+fn frames_of(t: &crate::io::parquet::Table, first: usize) -> Result<Vec<FrameRecord>> {
+    let path = t.path.as_path();
     let (ds, scene, seq) = (t.str("dataset")?, t.str("scene")?, t.str("sequence")?);
     let id = t.i64("frame_id")?;
     let (cp, dp, pp, so) = (t.str("color_path")?, t.str("depth_path")?, t.str("pose_path")?, t.i64("sens_offset")?);
@@ -63,9 +84,9 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {
     (0..t.num_rows())
         .map(|i| {
             let dataset = Dataset::parse(ds.value(i))
-                .ok_or_else(|| Error::format(path, format!("row {i}: unknown dataset `{}`", ds.value(i))))?;
+                .ok_or_else(|| Error::format(path, format!("row {}: unknown dataset `{}`", first + i, ds.value(i))))?;
             if poses[i].len() != 16 {
-                return Err(Error::format(path, format!("row {i}: pose has {} values", poses[i].len())));
+                return Err(Error::format(path, format!("row {}: pose has {} values", first + i, poses[i].len())));
             }
             let source = if so.is_null(i) {
                 FrameSource::Files { color: cp.value(i).into(), depth: dp.value(i).into(), pose: pp.value(i).into() }

@@ -164,6 +164,24 @@ impl Drop for StreamingWriter {
     }
 }
 
+/// A Parquet file as a sequence of tables of at most `rows` rows each, decoded one at a
+/// time: memory stays that of one batch however long the file is.
+pub fn read_batches(path: &Path, rows: usize) -> Result<impl Iterator<Item = Result<Table>>> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.with_batch_size(rows.max(1)).build())
+        .map_err(|e| pq_err(path, e))?;
+    let path = path.to_owned();
+    Ok(reader.map(move |b| b.map(|batch| Table { path: path.clone(), batch }).map_err(|e| pq_err(&path, e))))
+}
+
+/// Rows of a Parquet file, from its footer.
+pub fn row_count(path: &Path) -> Result<usize> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| pq_err(path, e))?;
+    Ok(b.metadata().file_metadata().num_rows() as usize)
+}
+
 /// Reads a whole Parquet file into one batch, with typed, named column access.
 pub fn read_table(path: &Path) -> Result<Table> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;

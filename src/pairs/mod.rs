@@ -102,6 +102,23 @@ pub struct PairsSummary {
     pub split_source: String,
     pub counts: BTreeMap<String, usize>,
     pub rejects: usize,
+    /// Fingerprint of what the manifests were built from (options, ingest, split and pair
+    /// list files): a rerun with the same is skipped.
+    #[serde(default)]
+    pub inputs: String,
+}
+
+/// Options, the ingest fingerprint, and size and mtime of every file the split comes from.
+fn pairs_inputs(root: &Path, opts: &PairsOptions, ingest_fingerprint: &str) -> String {
+    let mut text = format!("{}|{ingest_fingerprint}", serde_json::to_string(opts).expect("serialisable"));
+    for p in opts.split_file.iter().chain(&opts.pair_lists).cloned().chain([root.join("splits.txt")]) {
+        let meta = std::fs::metadata(&p).ok();
+        let mtime = meta.as_ref().and_then(|m| m.modified().ok());
+        text.push_str(&format!("|{}:{:?}:{mtime:?}", p.display(), meta.map(|m| m.len())));
+    }
+    let mut h = crate::io::Fnv::default();
+    h.bytes(text.as_bytes());
+    h.hex()
 }
 
 /// Which split each scene belongs to: the user's file, then `<root>/splits.txt`, then
@@ -146,7 +163,15 @@ pub fn manifest_path(work: &Path, name: &str) -> PathBuf {
 
 /// Ingest (reused when done) and then every split's manifest, plus imported pair lists.
 pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary> {
-    ingest::run(root, work, &opts.ingest)?;
+    let ingested = ingest::run(root, work, &opts.ingest)?;
+    let inputs = pairs_inputs(root, opts, &ingested.fingerprint);
+    let summary_path = work.join("pairs.json");
+    if let Ok(prev) = crate::io::read_json::<PairsSummary>(&summary_path) {
+        // pairs.json is written last, so with the same inputs the manifests are complete.
+        if prev.inputs == inputs && prev.counts.keys().all(|name| manifest_path(work, name).is_file()) {
+            return Ok(prev);
+        }
+    }
     let frames = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
     let mut rejects: Vec<Reject> = ingest::table::read_rejects(&work.join(ingest::REJECTS_FILE))?
         .into_iter()
@@ -191,13 +216,12 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
         counts.insert(name, pairs.len());
     }
     ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &rejects)?;
-    let summary = PairsSummary { split_source, counts, rejects: rejects.len() };
-    crate::io::write_json_atomic(&work.join("pairs.json"), &summary)?;
+    let summary = PairsSummary { split_source, counts, rejects: rejects.len(), inputs };
+    crate::io::write_json_atomic(&summary_path, &summary)?;
     Ok(summary)
 }
 
-/// Loads a manifest written by [`run`].
-pub fn read_manifest(work: &Path, name: &str) -> Result<Vec<PairRecord>> {
+fn existing_manifest(work: &Path, name: &str) -> Result<PathBuf> {
     let p = manifest_path(work, name);
     if !p.is_file() {
         return Err(Error::io(
@@ -205,7 +229,17 @@ pub fn read_manifest(work: &Path, name: &str) -> Result<Vec<PairRecord>> {
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such manifest; run `mbf-pipe pairs` first"),
         ));
     }
-    table::read_manifest(&p)
+    Ok(p)
+}
+
+/// Loads a manifest written by [`run`].
+pub fn read_manifest(work: &Path, name: &str) -> Result<Vec<PairRecord>> {
+    table::read_manifest(&existing_manifest(work, name)?)
+}
+
+/// A manifest written by [`run`], a batch of pairs at a time.
+pub fn stream_manifest(work: &Path, name: &str) -> Result<impl Iterator<Item = Result<Vec<PairRecord>>>> {
+    table::stream_manifest(&existing_manifest(work, name)?)
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@ use super::PairRecord;
 use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
 use crate::ingest::Dataset;
-use crate::io::parquet::{read_table, write_table, TableBuilder};
+use crate::io::parquet::{write_table, TableBuilder};
 use std::path::Path;
 
 pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
@@ -23,8 +23,28 @@ pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
 }
 
 pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
+    let mut out = Vec::new();
+    for batch in stream_manifest(path)? {
+        out.extend(batch?);
+    }
+    Ok(out)
+}
+
+/// A manifest's pairs in row order, a batch at a time.
+pub fn stream_manifest(path: &Path) -> Result<impl Iterator<Item = Result<Vec<PairRecord>>>> {
+    let mut first = 0;
+    Ok(crate::io::parquet::read_batches(path, 8192)?.map(move |t| {
+        let t = t?;
+        let pairs = pairs_of(&t, first);
+        first += t.num_rows();
+        pairs
+    }))
+}
+
+/// One batch's pairs; `first` is its first row in the file (for messages).
+fn pairs_of(t: &crate::io::parquet::Table, first: usize) -> Result<Vec<PairRecord>> {
     use arrow::array::Array;
-    let t = read_table(path)?;
+    let path = t.path.as_path();
     let (id, ds, scene, seq) = (t.i64("pair_id")?, t.str("dataset")?, t.str("scene")?, t.str("sequence")?);
     let (f0, f1, r0, r1) = (t.i64("frame0")?, t.i64("frame1")?, t.i64("frame0_row")?, t.i64("frame1_row")?);
     let gts = t.list_f64("gt_rt")?;
@@ -32,7 +52,10 @@ pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
         .map(|i| {
             let g = &gts[i];
             if g.len() != 12 {
-                return Err(Error::format(path, format!("row {i}: gt_rt has {} values, expected 12", g.len())));
+                return Err(Error::format(
+                    path,
+                    format!("row {}: gt_rt has {} values, expected 12", first + i, g.len()),
+                ));
             }
             let mut gt = Pose::identity();
             for r in 0..3 {
@@ -44,7 +67,7 @@ pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
             Ok(PairRecord {
                 pair_id: id.value(i) as u64,
                 dataset: Dataset::parse(ds.value(i))
-                    .ok_or_else(|| Error::format(path, format!("row {i}: unknown dataset")))?,
+                    .ok_or_else(|| Error::format(path, format!("row {}: unknown dataset", first + i)))?,
                 scene: scene.value(i).to_owned(),
                 sequence: seq.value(i).to_owned(),
                 frame0: f0.value(i),

@@ -59,8 +59,7 @@ const PLAN_FILE: &str = "plan.json";
 struct Unit {
     split: Split,
     file: String,
-    scene_pos: usize,
-    rows: Vec<usize>,
+    frames: Vec<FrameRecord>,
 }
 
 /// What a completed unit's marker records.
@@ -122,10 +121,10 @@ fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&
 }
 
 /// Paths, sizes and mtimes of the files a unit reads.
-fn unit_inputs(u: &Unit, frames: &[FrameRecord]) -> String {
+fn unit_inputs(u: &Unit) -> String {
     let mut text = String::new();
-    for &r in &u.rows {
-        let paths: Vec<&Path> = match &frames[r].source {
+    for f in &u.frames {
+        let paths: Vec<&Path> = match &f.source {
             ingest::FrameSource::Files { color, depth, pose } => vec![color, depth, pose],
             ingest::FrameSource::Sens { file, .. } => vec![file],
         };
@@ -143,29 +142,102 @@ fn unit_inputs(u: &Unit, frames: &[FrameRecord]) -> String {
     h.hex()
 }
 
-fn units(frames: &[FrameRecord], used: &BTreeMap<Split, BTreeSet<usize>>, per_file: usize) -> Vec<Unit> {
-    let scenes: BTreeSet<&str> = used.values().flatten().map(|&r| frames[r].scene.as_str()).collect();
-    let scene_pos: BTreeMap<&str, usize> = scenes.iter().enumerate().map(|(i, s)| (*s, i)).collect();
-    let mut out = Vec::new();
-    for (&split, rows) in used {
-        let mut by_scene: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-        for &r in rows {
-            by_scene.entry(frames[r].scene.as_str()).or_default().push(r);
+/// The file layout, from one streamed pass over the frame table: a few entries per
+/// scene, however many frames there are.
+struct Plan {
+    /// (split, scene) -> (its first file number within the split, frames used).
+    starts: BTreeMap<(Split, String), (usize, usize)>,
+    /// Each scene's position in sorted order (the `--shard` partition key).
+    scene_pos: BTreeMap<String, usize>,
+    /// Every file, in plan order.
+    files: Vec<String>,
+    datasets: BTreeSet<Dataset>,
+    /// The first training pair's two frames (limit calibration).
+    first_pair: Option<(FrameRecord, FrameRecord)>,
+}
+
+fn file_name(split: Split, n: usize) -> String {
+    format!("{}-{n:05}.parquet", split.as_str())
+}
+
+/// Rows of `frames.parquet` used by each split's pairs (flags per row), and the first
+/// training pair's rows, from the manifests streamed.
+type Used = BTreeMap<Split, Vec<bool>>;
+
+fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Option<(usize, usize)>)> {
+    let mut used = Used::new();
+    let mut first_train = None;
+    let names: BTreeSet<Split> = splits.iter().copied().chain([Split::Train]).collect();
+    for split in names {
+        let path = pairs::manifest_path(work, split.as_str());
+        let wanted = splits.contains(&split);
+        if !wanted && !path.is_file() {
+            continue;
         }
-        let mut n = 0;
-        for (scene, rows) in by_scene {
-            for chunk in rows.chunks(per_file.max(1)) {
-                out.push(Unit {
-                    split,
-                    file: format!("{}-{n:05}.parquet", split.as_str()),
-                    scene_pos: scene_pos[scene],
-                    rows: chunk.to_vec(),
-                });
-                n += 1;
+        let flags = used.entry(split).or_insert_with(|| vec![false; rows]);
+        for batch in pairs::stream_manifest(work, split.as_str())? {
+            for p in batch? {
+                if split == Split::Train && first_train.is_none() {
+                    first_train = p.row0.zip(p.row1);
+                }
+                for r in [p.row0, p.row1].into_iter().flatten() {
+                    *flags.get_mut(r).ok_or_else(|| {
+                        Error::format(
+                            &path,
+                            format!("pair {} names frame row {r}; frames.parquet has {rows}", p.pair_id),
+                        )
+                    })? = true;
+                }
             }
         }
+        if !wanted {
+            used.remove(&split);
+        }
     }
-    out
+    Ok((used, first_train))
+}
+
+fn plan(frames_path: &Path, used: &Used, first_train: Option<(usize, usize)>, per_file: usize) -> Result<Plan> {
+    let mut counts: BTreeMap<(Split, String), usize> = BTreeMap::new();
+    let mut datasets = BTreeSet::new();
+    let (mut a, mut b) = (None, None);
+    let mut row = 0;
+    for batch in ingest::table::stream_frames(frames_path)? {
+        for f in batch? {
+            datasets.insert(f.dataset);
+            for (&split, flags) in used {
+                if flags[row] {
+                    *counts.entry((split, f.scene.clone())).or_default() += 1;
+                }
+            }
+            match first_train {
+                Some((r0, _)) if r0 == row => a = Some(f),
+                Some((_, r1)) if r1 == row => b = Some(f),
+                _ => {}
+            }
+            row += 1;
+        }
+    }
+    let scene_pos: BTreeMap<String, usize> = counts
+        .keys()
+        .map(|(_, s)| s.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .enumerate()
+        .map(|(i, s)| (s, i))
+        .collect();
+    let mut starts = BTreeMap::new();
+    let mut files = Vec::new();
+    let mut next: BTreeMap<Split, usize> = BTreeMap::new();
+    for ((split, scene), &c) in &counts {
+        let n = next.entry(*split).or_default();
+        starts.insert((*split, scene.clone()), (*n, c));
+        for _ in 0..c.div_ceil(per_file) {
+            files.push(file_name(*split, *n));
+            *n += 1;
+        }
+    }
+    Ok(Plan { starts, scene_pos, files, datasets, first_pair: a.zip(b) })
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -188,8 +260,8 @@ pub struct PrepareSummary {
 /// and valid use limits calibrated on the first training pair (or the test constants
 /// when there is no training data).
 fn settings_for(
-    frames: &[FrameRecord],
-    first_train: Option<&pairs::PairRecord>,
+    first_pair: Option<&(FrameRecord, FrameRecord)>,
+    datasets: &BTreeSet<Dataset>,
     opts: &PrepareOptions,
 ) -> Result<BTreeMap<(Split, Dataset), PrepConfig>> {
     let base = |d: Dataset| PrepConfig {
@@ -199,13 +271,13 @@ fn settings_for(
         size: opts.size,
         ..PrepConfig::for_dataset(d)
     };
-    let calibrated = match first_train.and_then(|p| Some((p.row0?, p.row1?))) {
+    let calibrated = match first_pair {
         Some((a, b)) => {
-            let d = frames[a].dataset;
+            let d = a.dataset;
             let cfg = base(d);
             let mut counts = vec![Vec::new(); LEVELS];
-            for r in [a, b] {
-                for (l, c) in conv_counts(&frames[r], &load::load_frame(&frames[r])?, &cfg).into_iter().enumerate() {
+            for f in [a, b] {
+                for (l, c) in conv_counts(f, &load::load_frame(f)?, &cfg).into_iter().enumerate() {
                     counts[l].extend(c);
                 }
             }
@@ -216,7 +288,7 @@ fn settings_for(
     };
     let mut out = BTreeMap::new();
     for split in Split::ALL {
-        for d in frames.iter().map(|f| f.dataset).collect::<BTreeSet<_>>() {
+        for &d in datasets {
             let mut cfg = base(d);
             if split != Split::Test {
                 if let Some((_, lim)) = calibrated.filter(|(cd, _)| *cd == d) {
@@ -236,44 +308,84 @@ pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSum
         return Err(Error::Invalid(format!("--shard {}/{}: need 1 <= I <= N", me + 1, n)));
     }
     pairs::run(root, work, &opts.pairs)?;
-    let frames = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
-    let mut used: BTreeMap<Split, BTreeSet<usize>> = BTreeMap::new();
-    let mut first_train = None;
-    for &split in &opts.splits {
-        let ps = pairs::read_manifest(work, split.as_str())?;
-        if split == Split::Train {
-            first_train = ps.first().cloned();
-        }
-        let e = used.entry(split).or_default();
-        e.extend(ps.iter().flat_map(|p| [p.row0, p.row1]).flatten());
-    }
-    if first_train.is_none() && !opts.splits.contains(&Split::Train) {
-        first_train = pairs::read_manifest(work, Split::Train.as_str())?.first().cloned();
-    }
-    let settings = settings_for(&frames, first_train.as_ref(), opts)?;
+    run_on_manifests(root, work, opts, t0)
+}
+
+/// [`run`] after ingest and pairs: `WORK` holds frames.parquet and the manifests.
+pub fn run_on_manifests(
+    root: &Path,
+    work: &Path,
+    opts: &PrepareOptions,
+    t0: std::time::Instant,
+) -> Result<PrepareSummary> {
+    let (me, n) = opts.shard;
+    // Streamed: memory is bounded by a scene's frame records and the shards in flight,
+    // not by the dataset (frames.parquet is sorted by scene).
+    let frames_path = work.join(ingest::FRAMES_FILE);
+    let (used, first_train) = used_rows(work, &opts.splits, crate::io::parquet::row_count(&frames_path)?)?;
+    let plan = plan(&frames_path, &used, first_train, opts.frames_per_file.max(1))?;
+    let settings = settings_for(plan.first_pair.as_ref(), &plan.datasets, opts)?;
     let settings_key = |s: Split, d: Dataset| serde_json::to_string(&settings[&(s, d)]).expect("serialisable");
-    let all = units(&frames, &used, opts.frames_per_file);
-    let mine: Vec<&Unit> = all.iter().filter(|u| u.scene_pos % n == me).collect();
     let dir = shards_dir(work);
     // Every runner computes the same plan; the index merge checks it is complete.
-    let plan: Vec<&str> = all.iter().map(|u| u.file.as_str()).collect();
-    crate::io::write_json_atomic(&dir.join(PLAN_FILE), &plan)?;
-    let todo: Vec<&&Unit> = mine
-        .iter()
-        .filter(|u| {
-            let settings = settings_key(u.split, frames[u.rows[0]].dataset);
-            valid_marker(&dir, &u.file, Some(&settings), Some(&unit_inputs(u, &frames))).is_none()
-        })
-        .collect();
-    let progress = crate::progress::bar(todo.iter().map(|u| u.rows.len() as u64).sum(), "prepare");
-    let mut frames_written = 0;
-    let mut rejects = 0;
-    for u in &todo {
-        let settings_str = settings_key(u.split, frames[u.rows[0]].dataset);
-        let cfg = &settings[&(u.split, frames[u.rows[0]].dataset)];
-        let m = write_unit(&dir, u, &frames, cfg, settings_str, opts.row_group, &progress)?;
-        frames_written += m.frames.len();
-        rejects += m.rejects.len();
+    crate::io::write_json_atomic(&dir.join(PLAN_FILE), &plan.files)?;
+    let mine = |scene: &str| plan.scene_pos[scene] % n == me;
+    let total = plan.starts.iter().filter(|((_, scene), _)| mine(scene)).map(|(_, &(_, c))| c as u64).sum();
+    let progress = crate::progress::bar(total, "prepare");
+    let (mut files_mine, mut files_written, mut frames_written, mut rejects) = (0, 0, 0, 0);
+    let mut do_scene = |scene: &str, recs: Vec<(Split, FrameRecord)>| -> Result<()> {
+        if !mine(scene) {
+            return Ok(());
+        }
+        for &split in used.keys() {
+            let Some(&(first, count)) = plan.starts.get(&(split, scene.to_owned())) else { continue };
+            let frames: Vec<FrameRecord> = recs.iter().filter(|(s, _)| *s == split).map(|(_, f)| f.clone()).collect();
+            assert_eq!(frames.len(), count, "the plan and the work pass read the same table");
+            for (k, chunk) in frames.chunks(opts.frames_per_file.max(1)).enumerate() {
+                let u = Unit { split, file: file_name(split, first + k), frames: chunk.to_vec() };
+                let settings_str = settings_key(split, u.frames[0].dataset);
+                files_mine += 1;
+                if valid_marker(&dir, &u.file, Some(&settings_str), Some(&unit_inputs(&u))).is_some() {
+                    progress.inc(u.frames.len() as u64);
+                    continue;
+                }
+                let cfg = &settings[&(split, u.frames[0].dataset)];
+                let m = write_unit(&dir, &u, cfg, settings_str, opts.row_group, &progress)?;
+                files_written += 1;
+                frames_written += m.frames.len();
+                rejects += m.rejects.len();
+            }
+        }
+        Ok(())
+    };
+    // One scene's used frames at a time, in row order.
+    let mut current: Option<(String, Vec<(Split, FrameRecord)>)> = None;
+    let mut finished = BTreeSet::new();
+    let mut row = 0;
+    for batch in ingest::table::stream_frames(&frames_path)? {
+        for f in batch? {
+            let splits: Vec<Split> = used.iter().filter(|(_, flags)| flags[row]).map(|(&s, _)| s).collect();
+            row += 1;
+            if splits.is_empty() {
+                continue;
+            }
+            if current.as_ref().is_some_and(|(s, _)| *s != f.scene) {
+                let (scene, recs) = current.take().expect("checked");
+                do_scene(&scene, recs)?;
+                finished.insert(scene);
+            }
+            if finished.contains(&f.scene) {
+                return Err(Error::format(
+                    &frames_path,
+                    format!("scene `{}` appears in two runs of rows: not written by ingest; rerun it", f.scene),
+                ));
+            }
+            let entry = current.get_or_insert_with(|| (f.scene.clone(), Vec::new()));
+            entry.1.extend(splits.into_iter().map(|s| (s, f.clone())));
+        }
+    }
+    if let Some((scene, recs)) = current {
+        do_scene(&scene, recs)?;
     }
     progress.finish_and_clear();
     let index_complete = matches!(merge_index(work)?, IndexState::Complete(_));
@@ -283,9 +395,9 @@ pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSum
         data_root: root.to_owned(),
         shard: opts.shard,
         settings: settings.iter().map(|((s, d), c)| (format!("{}/{}", s.as_str(), d.as_str()), c.clone())).collect(),
-        files_total: all.len(),
-        files_written: todo.len(),
-        files_skipped: mine.len() - todo.len(),
+        files_total: plan.files.len(),
+        files_written,
+        files_skipped: files_mine - files_written,
         frames_written,
         rejects,
         seconds: secs,
@@ -300,7 +412,6 @@ pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSum
 fn write_unit(
     dir: &Path,
     u: &Unit,
-    frames: &[FrameRecord],
     cfg: &PrepConfig,
     settings: String,
     row_group: usize,
@@ -319,26 +430,23 @@ fn write_unit(
         }
         w.as_mut().expect("created").write(&batch)
     };
-    for chunk in u.rows.chunks(row_group.max(1)) {
+    for chunk in u.frames.chunks(row_group.max(1)) {
         // Encoding of the previous row group overlaps the next group's compute.
         let (results, wrote) = rayon::join(
             || -> Vec<_> {
-                chunk
-                    .par_iter()
-                    .map(|&r| load::load_frame(&frames[r]).map(|f| prepare_frame(&frames[r], &f, cfg)))
-                    .collect()
+                chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect()
             },
             || pending.take().map(|b| write(&mut writer, b)).transpose(),
         );
         wrote?;
         let mut ok = Vec::new();
-        for (&r, res) in chunk.iter().zip(results) {
+        for (rec, res) in chunk.iter().zip(results) {
             progress.inc(1);
             match res {
                 Ok(p) => ok.push(p),
                 Err(e) => {
-                    let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(&frames[r]));
-                    rejects.push((at, frames[r].frame_id, e.to_string()))
+                    let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(rec));
+                    rejects.push((at, rec.frame_id, e.to_string()))
                 }
             }
         }
@@ -362,7 +470,7 @@ fn write_unit(
         bytes,
         fnv64,
         settings,
-        inputs: unit_inputs(u, frames),
+        inputs: unit_inputs(u),
         frames: done,
         rejects,
     };
