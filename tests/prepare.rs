@@ -246,3 +246,39 @@ fn frames_of_two_sequences_with_the_same_ids_stay_apart() {
     assert_eq!((f1.sequence.as_str(), f2.sequence.as_str()), ("scene0000_00_seq-01", "scene0000_00_seq-02"));
     assert_ne!(f1.depth, f2.depth);
 }
+
+#[test]
+fn an_unreadable_first_training_pair_is_a_reject_and_the_next_pair_calibrates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
+    let cfg = SynthConfig {
+        layout: SynthLayout::ThreeDMatch,
+        scenes: 1,
+        frames: 45,
+        seed: 4,
+        depth_size: (160, 120),
+        ..SynthConfig::default()
+    };
+    synthesize(&cfg, &root).unwrap();
+    let split = tmp.path().join("split.txt");
+    std::fs::write(&split, "TRAIN, scene0000_00\n").unwrap();
+    let pairs = mbf_pipe::pairs::PairsOptions { split_file: Some(split), ..Default::default() };
+    mbf_pipe::pairs::run(&root, &work, &pairs).unwrap();
+    // Corrupted after ingest validated it, keeping size and mtime so that ingest's
+    // fingerprint still holds (a disk error, say): frame 20 is view 0 of the first
+    // training pair (20, 0).
+    let bad = root.join("scene0000_00/seq-01/frame-000020.depth.png");
+    let (len, mtime) = (std::fs::metadata(&bad).unwrap().len(), std::fs::metadata(&bad).unwrap().modified().unwrap());
+    std::fs::write(&bad, vec![7u8; len as usize]).unwrap();
+    std::fs::File::options().write(true).open(&bad).unwrap().set_modified(mtime).unwrap();
+    let s = run::run(&root, &work, &PrepareOptions { pairs, splits: vec![Split::Train], ..opts() }).unwrap();
+    assert!(s.calibration.starts_with("skipped pair scene0000_00_seq-01/20-0"), "{}", s.calibration);
+    assert!(s.calibration.contains("frame-000020.depth.png"), "{}", s.calibration);
+    assert!(s.calibration.ends_with("limits from scene0000_00_seq-01 frames 21 and 1"), "{}", s.calibration);
+    assert_eq!(s.rejects, 1);
+    // 5 training pairs (45 - 40) use frames 0..5 and 20..25; all but the bad one are prepared.
+    assert_eq!(s.frames_written, 9);
+    let rejects = mbf_pipe::ingest::table::read_rejects(&shards_dir(&work).join("rejects.parquet")).unwrap();
+    assert_eq!(rejects.len(), 1);
+    assert!(rejects[0].path.ends_with("frame-000020.depth.png") && rejects[0].frame == Some(20), "{:?}", rejects[0]);
+}

@@ -7,7 +7,7 @@
 //! gets a `.done` marker (frames, size, hash, settings): a rerun skips units with a
 //! valid marker and redoes the rest. The index is built from the markers.
 
-use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSource, PrepConfig, LEVELS};
+use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSource, PrepConfig};
 use super::shard;
 use crate::error::{Error, Result};
 use crate::ingest::{self, load, Dataset, FrameRecord, Reject};
@@ -152,8 +152,8 @@ struct Plan {
     /// Every file, in plan order.
     files: Vec<String>,
     datasets: BTreeSet<Dataset>,
-    /// The first training pair's two frames (limit calibration).
-    first_pair: Option<(FrameRecord, FrameRecord)>,
+    /// The first training pairs' frames, in manifest order (limit calibration).
+    first_pairs: Vec<(FrameRecord, FrameRecord)>,
 }
 
 fn file_name(split: Split, n: usize) -> String {
@@ -164,9 +164,9 @@ fn file_name(split: Split, n: usize) -> String {
 /// training pair's rows, from the manifests streamed.
 type Used = BTreeMap<Split, Vec<bool>>;
 
-fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Option<(usize, usize)>)> {
+fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Vec<(usize, usize)>)> {
     let mut used = Used::new();
-    let mut first_train = None;
+    let mut first_train = Vec::new();
     let names: BTreeSet<Split> = splits.iter().copied().chain([Split::Train]).collect();
     for split in names {
         let path = pairs::manifest_path(work, split.as_str());
@@ -177,8 +177,8 @@ fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Option
         let flags = used.entry(split).or_insert_with(|| vec![false; rows]);
         for batch in pairs::stream_manifest(work, split.as_str())? {
             for p in batch? {
-                if split == Split::Train && first_train.is_none() {
-                    first_train = p.row0.zip(p.row1);
+                if split == Split::Train && first_train.len() < CALIBRATION_PAIRS {
+                    first_train.extend(p.row0.zip(p.row1));
                 }
                 for r in [p.row0, p.row1].into_iter().flatten() {
                     *flags.get_mut(r).ok_or_else(|| {
@@ -197,10 +197,11 @@ fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Option
     Ok((used, first_train))
 }
 
-fn plan(frames_path: &Path, used: &Used, first_train: Option<(usize, usize)>, per_file: usize) -> Result<Plan> {
+fn plan(frames_path: &Path, used: &Used, first_train: &[(usize, usize)], per_file: usize) -> Result<Plan> {
     let mut counts: BTreeMap<(Split, String), usize> = BTreeMap::new();
     let mut datasets = BTreeSet::new();
-    let (mut a, mut b) = (None, None);
+    let wanted: BTreeSet<usize> = first_train.iter().flat_map(|&(a, b)| [a, b]).collect();
+    let mut kept: BTreeMap<usize, FrameRecord> = BTreeMap::new();
     let mut row = 0;
     for batch in ingest::table::stream_frames(frames_path)? {
         for f in batch? {
@@ -210,10 +211,8 @@ fn plan(frames_path: &Path, used: &Used, first_train: Option<(usize, usize)>, pe
                     *counts.entry((split, f.scene.clone())).or_default() += 1;
                 }
             }
-            match first_train {
-                Some((r0, _)) if r0 == row => a = Some(f),
-                Some((_, r1)) if r1 == row => b = Some(f),
-                _ => {}
+            if wanted.contains(&row) {
+                kept.insert(row, f);
             }
             row += 1;
         }
@@ -237,7 +236,9 @@ fn plan(frames_path: &Path, used: &Used, first_train: Option<(usize, usize)>, pe
             *n += 1;
         }
     }
-    Ok(Plan { starts, scene_pos, files, datasets, first_pair: a.zip(b) })
+    let first_pairs =
+        first_train.iter().filter_map(|(a, b)| Some((kept.get(a)?.clone(), kept.get(b)?.clone()))).collect();
+    Ok(Plan { starts, scene_pos, files, datasets, first_pairs })
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -254,16 +255,22 @@ pub struct PrepareSummary {
     pub seconds: f64,
     pub frames_per_second: f64,
     pub index_complete: bool,
+    /// Which training pair calibrated the limits (and any skipped for unreadable frames).
+    #[serde(default)]
+    pub calibration: String,
 }
 
+/// Training pairs tried, in order, for the limit calibration.
+const CALIBRATION_PAIRS: usize = 8;
+
 /// The per-(split, dataset) settings: test limits are the reference's constants; train
-/// and valid use limits calibrated on the first training pair (or the test constants
-/// when there is no training data).
+/// and valid use limits calibrated on the first training pair whose frames load (or the
+/// test constants when there is no training data). Also says which pair that was.
 fn settings_for(
-    first_pair: Option<&(FrameRecord, FrameRecord)>,
+    first_pairs: &[(FrameRecord, FrameRecord)],
     datasets: &BTreeSet<Dataset>,
     opts: &PrepareOptions,
-) -> Result<BTreeMap<(Split, Dataset), PrepConfig>> {
+) -> Result<(BTreeMap<(Split, Dataset), PrepConfig>, String)> {
     let base = |d: Dataset| PrepConfig {
         k_v2g: opts.k_v2g,
         intrinsics: opts.intrinsics,
@@ -271,21 +278,32 @@ fn settings_for(
         size: opts.size,
         ..PrepConfig::for_dataset(d)
     };
-    let calibrated = match first_pair {
-        Some((a, b)) => {
-            let d = a.dataset;
-            let cfg = base(d);
-            let mut counts = vec![Vec::new(); LEVELS];
-            for f in [a, b] {
-                for (l, c) in conv_counts(f, &load::load_frame(f)?, &cfg).into_iter().enumerate() {
-                    counts[l].extend(c);
-                }
+    let mut calibrated = None;
+    let mut notes = Vec::new();
+    // A frame that does not load is a reject of its shard; the calibration takes the next pair.
+    for (a, b) in first_pairs {
+        let cfg = base(a.dataset);
+        match [a, b].map(|f| load::load_frame(f).map(|l| conv_counts(f, &l, &cfg))) {
+            [Ok(ca), Ok(cb)] => {
+                let counts: Vec<Vec<u32>> = ca.into_iter().zip(cb).map(|(x, y)| [x, y].concat()).collect();
+                let lim = calibrate_limits(&counts);
+                calibrated = Some((a.dataset, [lim[0], lim[1], lim[2]]));
+                notes.push(format!("limits from {} frames {} and {}", a.sequence, a.frame_id, b.frame_id));
+                break;
             }
-            let lim = calibrate_limits(&counts);
-            Some((d, [lim[0], lim[1], lim[2]]))
+            [ra, rb] => {
+                let e = ra.err().or(rb.err()).expect("one failed");
+                notes.push(format!("skipped pair {}/{}-{}: {e}", a.sequence, a.frame_id, b.frame_id));
+            }
         }
-        None => None,
-    };
+    }
+    if calibrated.is_none() && !first_pairs.is_empty() {
+        return Err(Error::Invalid(format!(
+            "no frame pair among the first {} training pairs loads, so no limits can be calibrated: {}",
+            first_pairs.len(),
+            notes.join("; ")
+        )));
+    }
     let mut out = BTreeMap::new();
     for split in Split::ALL {
         for &d in datasets {
@@ -298,7 +316,7 @@ fn settings_for(
             out.insert((split, d), cfg);
         }
     }
-    Ok(out)
+    Ok((out, notes.join("; ")))
 }
 
 pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSummary> {
@@ -323,8 +341,8 @@ pub fn run_on_manifests(
     // not by the dataset (frames.parquet is sorted by scene).
     let frames_path = work.join(ingest::FRAMES_FILE);
     let (used, first_train) = used_rows(work, &opts.splits, crate::io::parquet::row_count(&frames_path)?)?;
-    let plan = plan(&frames_path, &used, first_train, opts.frames_per_file.max(1))?;
-    let settings = settings_for(plan.first_pair.as_ref(), &plan.datasets, opts)?;
+    let plan = plan(&frames_path, &used, &first_train, opts.frames_per_file.max(1))?;
+    let (settings, calibration) = settings_for(&plan.first_pairs, &plan.datasets, opts)?;
     let settings_key = |s: Split, d: Dataset| serde_json::to_string(&settings[&(s, d)]).expect("serialisable");
     let dir = shards_dir(work);
     // Every runner computes the same plan; the index merge checks it is complete.
@@ -403,6 +421,7 @@ pub fn run_on_manifests(
         seconds: secs,
         frames_per_second: frames_written as f64 / secs.max(1e-9),
         index_complete,
+        calibration,
     };
     let name = if n == 1 { "prepare.json".to_owned() } else { format!("prepare-{:05}-of-{n:05}.json", me + 1) };
     crate::io::write_json_atomic(&work.join(name), &summary)?;
