@@ -22,6 +22,19 @@ fn data(dir: &Path, frames: usize) {
     synthesize(&cfg, dir).unwrap();
 }
 
+/// One synthetic 3DMatch scene at 160x120.
+fn one_scene(root: &Path, frames: usize, seed: u64) {
+    let cfg = SynthConfig {
+        layout: SynthLayout::ThreeDMatch,
+        scenes: 1,
+        frames,
+        seed,
+        depth_size: (160, 120),
+        ..SynthConfig::default()
+    };
+    synthesize(&cfg, root).unwrap();
+}
+
 fn opts() -> PrepareOptions {
     // The CLI's defaults but for these two, which the kill -9 run passes as flags.
     PrepareOptions { size: SIZE, frames_per_file: 6, ..PrepareOptions::default() }
@@ -212,15 +225,7 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
 fn frames_of_two_sequences_with_the_same_ids_stay_apart() {
     let tmp = tempfile::tempdir().unwrap();
     let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
-    let cfg = SynthConfig {
-        layout: SynthLayout::ThreeDMatch,
-        scenes: 1,
-        frames: 41,
-        seed: 2,
-        depth_size: (160, 120),
-        ..SynthConfig::default()
-    };
-    synthesize(&cfg, &root).unwrap();
+    one_scene(&root, 41, 2);
     // A second sequence whose frame ids restart at 0, with different depth (0.5 m nearer).
     let (a, b) = (root.join("scene0000_00/seq-01"), root.join("scene0000_00/seq-02"));
     std::fs::create_dir(&b).unwrap();
@@ -251,15 +256,7 @@ fn frames_of_two_sequences_with_the_same_ids_stay_apart() {
 fn an_unreadable_first_training_pair_is_a_reject_and_the_next_pair_calibrates() {
     let tmp = tempfile::tempdir().unwrap();
     let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
-    let cfg = SynthConfig {
-        layout: SynthLayout::ThreeDMatch,
-        scenes: 1,
-        frames: 45,
-        seed: 4,
-        depth_size: (160, 120),
-        ..SynthConfig::default()
-    };
-    synthesize(&cfg, &root).unwrap();
+    one_scene(&root, 45, 4);
     let split = tmp.path().join("split.txt");
     std::fs::write(&split, "TRAIN, scene0000_00\n").unwrap();
     let pairs = mbf_pipe::pairs::PairsOptions { split_file: Some(split), ..Default::default() };

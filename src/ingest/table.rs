@@ -49,23 +49,13 @@ pub fn write_frames(path: &Path, frames: &[FrameRecord]) -> Result<()> {
 }
 
 pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {
-    let mut out = Vec::new();
-    for batch in stream_frames(path)? {
-        out.extend(batch?);
-    }
-    Ok(out)
+    crate::io::parquet::read_records(path, frames_of)
 }
 
 /// The frames of `frames.parquet` in row order, a batch at a time (bounded memory on
 /// datasets of millions of frames).
 pub fn stream_frames(path: &Path) -> Result<impl Iterator<Item = Result<Vec<FrameRecord>>>> {
-    let mut first = 0;
-    Ok(crate::io::parquet::read_batches(path, 8192)?.map(move |t| {
-        let t = t?;
-        let rows = frames_of(&t, first);
-        first += t.num_rows();
-        rows
-    }))
+    crate::io::parquet::stream_records(path, frames_of)
 }
 
 /// One batch's frames; `first` is its first row in the file (for messages).

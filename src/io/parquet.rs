@@ -175,6 +175,30 @@ pub fn read_batches(path: &Path, rows: usize) -> Result<impl Iterator<Item = Res
     Ok(reader.map(move |b| b.map(|batch| Table { path: path.clone(), batch }).map_err(|e| pq_err(&path, e))))
 }
 
+/// Records converted from a Parquet file a batch of 8192 rows at a time, in row order;
+/// `convert(batch, its first row in the file)`.
+pub fn stream_records<T>(
+    path: &Path,
+    convert: fn(&Table, usize) -> Result<Vec<T>>,
+) -> Result<impl Iterator<Item = Result<Vec<T>>>> {
+    let mut first = 0;
+    Ok(read_batches(path, 8192)?.map(move |t| {
+        let t = t?;
+        let records = convert(&t, first);
+        first += t.num_rows();
+        records
+    }))
+}
+
+/// Every record of a file, through [`stream_records`].
+pub fn read_records<T>(path: &Path, convert: fn(&Table, usize) -> Result<Vec<T>>) -> Result<Vec<T>> {
+    let mut out = Vec::new();
+    for batch in stream_records(path, convert)? {
+        out.extend(batch?);
+    }
+    Ok(out)
+}
+
 /// Rows of a Parquet file, from its footer.
 pub fn row_count(path: &Path) -> Result<usize> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;

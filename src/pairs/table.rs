@@ -23,22 +23,12 @@ pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
 }
 
 pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {
-    let mut out = Vec::new();
-    for batch in stream_manifest(path)? {
-        out.extend(batch?);
-    }
-    Ok(out)
+    crate::io::parquet::read_records(path, pairs_of)
 }
 
 /// A manifest's pairs in row order, a batch at a time.
 pub fn stream_manifest(path: &Path) -> Result<impl Iterator<Item = Result<Vec<PairRecord>>>> {
-    let mut first = 0;
-    Ok(crate::io::parquet::read_batches(path, 8192)?.map(move |t| {
-        let t = t?;
-        let pairs = pairs_of(&t, first);
-        first += t.num_rows();
-        pairs
-    }))
+    crate::io::parquet::stream_records(path, pairs_of)
 }
 
 /// One batch's pairs; `first` is its first row in the file (for messages).
