@@ -168,7 +168,9 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
     let summary_path = work.join("pairs.json");
     if let Ok(prev) = crate::io::read_json::<PairsSummary>(&summary_path) {
         // pairs.json is written last, so with the same inputs the manifests are complete.
-        if prev.inputs == inputs && prev.counts.keys().all(|name| manifest_path(work, name).is_file()) {
+        // A rebuilt ingest rewrote rejects.parquet without the pairs rejects: redo them.
+        let complete = prev.counts.keys().all(|name| manifest_path(work, name).is_file());
+        if ingested.reused && prev.inputs == inputs && complete {
             return Ok(prev);
         }
     }

@@ -420,7 +420,8 @@ pub fn pixel_level_tables(
         }
     }
     let near_origin = pts.iter().any(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < r * r * (1.0 + MARGIN));
-    if pixel_of.len() != pts.len() || pts.is_empty() || near_origin || limit.max(k) == 0 {
+    // r² must be positive for every point to be its own neighbour (p2i and the widths rely on it).
+    if pixel_of.len() != pts.len() || pts.is_empty() || near_origin || limit.max(k) == 0 || !(r * r > 0.0) {
         return None;
     }
     let keep = limit.max(k).min(pts.len());
@@ -548,5 +549,6 @@ mod tests {
         let close_pts: Vec<[f32; 3]> = close.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect();
         assert!(pixel_level_tables(&close, &close_pts, r, limit, k).is_none());
         assert!(pixel_level_tables(&img, &pts[1..], r, limit, k).is_none());
+        assert!(pixel_level_tables(&img, &pts, 0.0, limit, 1).is_none(), "no point is its own neighbour");
     }
 }

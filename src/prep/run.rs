@@ -321,12 +321,16 @@ fn settings_for(
 
 pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSummary> {
     let t0 = std::time::Instant::now();
-    let (me, n) = opts.shard;
+    check_shard(opts.shard)?;
+    pairs::run(root, work, &opts.pairs)?;
+    run_on_manifests(root, work, opts, t0)
+}
+
+fn check_shard((me, n): (usize, usize)) -> Result<()> {
     if n == 0 || me >= n {
         return Err(Error::Invalid(format!("--shard {}/{}: need 1 <= I <= N", me + 1, n)));
     }
-    pairs::run(root, work, &opts.pairs)?;
-    run_on_manifests(root, work, opts, t0)
+    Ok(())
 }
 
 /// [`run`] after ingest and pairs: `WORK` holds frames.parquet and the manifests.
@@ -336,6 +340,7 @@ pub fn run_on_manifests(
     opts: &PrepareOptions,
     t0: std::time::Instant,
 ) -> Result<PrepareSummary> {
+    check_shard(opts.shard)?;
     let (me, n) = opts.shard;
     // Streamed: memory is bounded by a scene's frame records and the shards in flight,
     // not by the dataset (frames.parquet is sorted by scene).
