@@ -10,29 +10,25 @@ use std::sync::Arc;
 
 const SIZE: usize = 48;
 
-fn data(dir: &Path, frames: usize) {
+/// Synthetic 3DMatch scenes at 160x120.
+fn scenes(dir: &Path, scenes: usize, frames: usize, seed: u64) {
     let cfg = SynthConfig {
         layout: SynthLayout::ThreeDMatch,
-        scenes: 3,
+        scenes,
         frames,
-        seed: 11,
+        seed,
         depth_size: (160, 120),
         ..SynthConfig::default()
     };
     synthesize(&cfg, dir).unwrap();
 }
 
-/// One synthetic 3DMatch scene at 160x120.
+fn data(dir: &Path, frames: usize) {
+    scenes(dir, 3, frames, 11);
+}
+
 fn one_scene(root: &Path, frames: usize, seed: u64) {
-    let cfg = SynthConfig {
-        layout: SynthLayout::ThreeDMatch,
-        scenes: 1,
-        frames,
-        seed,
-        depth_size: (160, 120),
-        ..SynthConfig::default()
-    };
-    synthesize(&cfg, root).unwrap();
+    scenes(root, 1, frames, seed);
 }
 
 fn opts() -> PrepareOptions {

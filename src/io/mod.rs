@@ -48,6 +48,21 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_slice(&bytes).map_err(|e| Error::format(path, format!("bad JSON: {e}")))
 }
 
+/// Hash of `prefix` and each file's path, size and mtime (missing files included as
+/// such): what change detection compares, without reading the files.
+pub fn files_fingerprint<'a>(prefix: &str, paths: impl IntoIterator<Item = &'a Path>) -> String {
+    let mut text = prefix.to_owned();
+    for p in paths {
+        let meta = std::fs::metadata(p).ok();
+        let mtime =
+            meta.as_ref().and_then(|m| m.modified().ok()).and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+        text.push_str(&format!("{}|{:?}|{:?}\n", p.display(), meta.map(|m| m.len()), mtime));
+    }
+    let mut h = Fnv::default();
+    h.bytes(text.as_bytes());
+    h.hex()
+}
+
 /// FNV-1a, 64-bit: a stable (across versions and platforms) fingerprint for change
 /// detection, fed incrementally. Not for security.
 #[derive(Clone, Copy, Debug)]

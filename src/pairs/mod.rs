@@ -110,15 +110,12 @@ pub struct PairsSummary {
 
 /// Options, the ingest fingerprint, and size and mtime of every file the split comes from.
 fn pairs_inputs(root: &Path, opts: &PairsOptions, ingest_fingerprint: &str) -> String {
-    let mut text = format!("{}|{ingest_fingerprint}", serde_json::to_string(opts).expect("serialisable"));
-    for p in opts.split_file.iter().chain(&opts.pair_lists).cloned().chain([root.join("splits.txt")]) {
-        let meta = std::fs::metadata(&p).ok();
-        let mtime = meta.as_ref().and_then(|m| m.modified().ok());
-        text.push_str(&format!("|{}:{:?}:{mtime:?}", p.display(), meta.map(|m| m.len())));
-    }
-    let mut h = crate::io::Fnv::default();
-    h.bytes(text.as_bytes());
-    h.hex()
+    let prefix = format!("{}|{ingest_fingerprint}\n", serde_json::to_string(opts).expect("serialisable"));
+    let splits = root.join("splits.txt");
+    crate::io::files_fingerprint(
+        &prefix,
+        opts.split_file.iter().chain(&opts.pair_lists).map(PathBuf::as_path).chain([splits.as_path()]),
+    )
 }
 
 /// Which split each scene belongs to: the user's file, then `<root>/splits.txt`, then

@@ -113,13 +113,12 @@ impl CellGrid {
     /// (distance, index).
     fn within(&self, q: &[f32; 3], r: f32, out: &mut Vec<u64>) {
         let r2 = r * r;
-        let [xs, ys, zs] = &self.xyz;
         self.scan(
             q,
             r,
             |_| r2 * (1.0 + MARGIN),
             |a, b| {
-                let run = Run { xs: &xs[a..b], ys: &ys[a..b], zs: &zs[a..b], ids: &self.ids[a..b] };
+                let run = self.run(a, b);
                 #[cfg(target_arch = "x86_64")]
                 if self.avx512 {
                     // SAFETY: `avx512` was set from runtime detection of AVX-512F.
@@ -128,6 +127,12 @@ impl CellGrid {
                 run.within(q, r2, out)
             },
         );
+    }
+
+    /// Supports a..b of the cell order.
+    fn run(&self, a: usize, b: usize) -> Run<'_> {
+        let [xs, ys, zs] = &self.xyz;
+        Run { xs: &xs[a..b], ys: &ys[a..b], zs: &zs[a..b], ids: &self.ids[a..b] }
     }
 
     /// The packed key of the nearest support strictly within r. Rows are visited own row
@@ -144,9 +149,8 @@ impl CellGrid {
                 f32::from_bits((b >> 32) as u32) * (1.0 + MARGIN) + f32::MIN_POSITIVE
             }
         };
-        let [xs, ys, zs] = &self.xyz;
         self.scan(q, r, bound, |a, b| {
-            let run = Run { xs: &xs[a..b], ys: &ys[a..b], zs: &zs[a..b], ids: &self.ids[a..b] };
+            let run = self.run(a, b);
             #[cfg(target_arch = "x86_64")]
             if self.avx512 {
                 // SAFETY: `avx512` was set from runtime detection of AVX-512F.
@@ -409,7 +413,7 @@ pub fn pixel_level_tables(
     let mut pixel_of = Vec::with_capacity(pts.len());
     let mut level_of = vec![-1i32; img.len()];
     for (i, p) in img.iter().enumerate() {
-        if p.iter().all(|&c| c != 0.0) {
+        if super::pyramid::is_point(p) {
             if pts.get(pixel_of.len()) != Some(p) {
                 return None;
             }
@@ -532,7 +536,7 @@ mod tests {
                 img.push(if hole { [0.0; 3] } else { [(u as f32 - 14.5) * 0.01 * z, (v as f32 - 14.5) * 0.01 * z, z] });
             }
         }
-        let pts: Vec<[f32; 3]> = img.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect();
+        let pts = crate::prep::pyramid::filter_holes(&img);
         let (r, limit, k) = (0.035, 20, 9);
         let (conv, p2i, i2p) = pixel_level_tables(&img, &pts, r, limit, k).expect("level 0 is the pixels");
         assert_eq!(conv, radius_table(&pts, &pts, r, limit).0);
@@ -546,7 +550,7 @@ mod tests {
         assert!(pixel_level_tables(&on_axis, &pts, r, limit, k).is_none());
         let mut close = img.clone();
         close[31] = [0.01, 0.01, 0.02];
-        let close_pts: Vec<[f32; 3]> = close.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect();
+        let close_pts = crate::prep::pyramid::filter_holes(&close);
         assert!(pixel_level_tables(&close, &close_pts, r, limit, k).is_none());
         assert!(pixel_level_tables(&img, &pts[1..], r, limit, k).is_none());
         assert!(pixel_level_tables(&img, &pts, 0.0, limit, 1).is_none(), "no point is its own neighbour");

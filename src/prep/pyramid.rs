@@ -53,10 +53,15 @@ pub fn point_pyramid(depth: &DepthMap, k: &Intrinsics, levels: usize) -> Vec<Vec
     out
 }
 
+/// Whether a pixel point is kept by [`filter_holes`]: all three coordinates non-zero.
+pub fn is_point(p: &[f32; 3]) -> bool {
+    p.iter().all(|&c| c != 0.0)
+}
+
 /// The geometric branch's input: pixel points with all three coordinates non-zero
 /// (the reference's `filter_holes`), in pixel order.
 pub fn filter_holes(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    points.iter().copied().filter(|p| p.iter().all(|&c| c != 0.0)).collect()
+    points.iter().copied().filter(is_point).collect()
 }
 
 #[cfg(test)]

@@ -55,11 +55,10 @@ pub const INDEX_FILE: &str = "index.parquet";
 const PLAN_FILE: &str = "plan.json";
 
 /// One output file's worth of frames.
-#[derive(Clone, Debug)]
-struct Unit {
+struct Unit<'a> {
     split: Split,
     file: String,
-    frames: Vec<FrameRecord>,
+    frames: &'a [FrameRecord],
 }
 
 /// What a completed unit's marker records.
@@ -122,24 +121,13 @@ fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&
 
 /// Paths, sizes and mtimes of the files a unit reads.
 fn unit_inputs(u: &Unit) -> String {
-    let mut text = String::new();
-    for f in &u.frames {
-        let paths: Vec<&Path> = match &f.source {
+    let paths = u.frames.iter().flat_map(|f| -> Vec<&Path> {
+        match &f.source {
             ingest::FrameSource::Files { color, depth, pose } => vec![color, depth, pose],
             ingest::FrameSource::Sens { file, .. } => vec![file],
-        };
-        for p in paths {
-            let meta = std::fs::metadata(p).ok();
-            let mtime = meta
-                .as_ref()
-                .and_then(|m| m.modified().ok())
-                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
-            text.push_str(&format!("{}|{:?}|{:?}\n", p.display(), meta.map(|m| m.len()), mtime));
         }
-    }
-    let mut h = crate::io::Fnv::default();
-    h.bytes(text.as_bytes());
-    h.hex()
+    });
+    crate::io::files_fingerprint("", paths)
 }
 
 /// The file layout, from one streamed pass over the frame table: a few entries per
@@ -170,16 +158,22 @@ fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Vec<(u
     let names: BTreeSet<Split> = splits.iter().copied().chain([Split::Train]).collect();
     for split in names {
         let path = pairs::manifest_path(work, split.as_str());
-        let wanted = splits.contains(&split);
-        if !wanted && !path.is_file() {
+        // Train is read for the calibration pairs alone when it is not prepared.
+        let mut flags = splits.contains(&split).then(|| vec![false; rows]);
+        if flags.is_none() && !path.is_file() {
             continue;
         }
-        let flags = used.entry(split).or_insert_with(|| vec![false; rows]);
-        for batch in pairs::stream_manifest(work, split.as_str())? {
+        'manifest: for batch in pairs::stream_manifest(work, split.as_str())? {
             for p in batch? {
                 if split == Split::Train && first_train.len() < CALIBRATION_PAIRS {
                     first_train.extend(p.row0.zip(p.row1));
                 }
+                let Some(flags) = flags.as_mut() else {
+                    if first_train.len() == CALIBRATION_PAIRS {
+                        break 'manifest;
+                    }
+                    continue;
+                };
                 for r in [p.row0, p.row1].into_iter().flatten() {
                     *flags.get_mut(r).ok_or_else(|| {
                         Error::format(
@@ -190,8 +184,8 @@ fn used_rows(work: &Path, splits: &[Split], rows: usize) -> Result<(Used, Vec<(u
                 }
             }
         }
-        if !wanted {
-            used.remove(&split);
+        if let Some(flags) = flags {
+            used.insert(split, flags);
         }
     }
     Ok((used, first_train))
@@ -356,16 +350,15 @@ pub fn run_on_manifests(
     let total = plan.starts.iter().filter(|((_, scene), _)| mine(scene)).map(|(_, &(_, c))| c as u64).sum();
     let progress = crate::progress::bar(total, "prepare");
     let (mut files_mine, mut files_written, mut frames_written, mut rejects) = (0, 0, 0, 0);
-    let mut do_scene = |scene: &str, recs: Vec<(Split, FrameRecord)>| -> Result<()> {
+    let mut do_scene = |scene: &str, recs: BTreeMap<Split, Vec<FrameRecord>>| -> Result<()> {
         if !mine(scene) {
             return Ok(());
         }
-        for &split in used.keys() {
-            let Some(&(first, count)) = plan.starts.get(&(split, scene.to_owned())) else { continue };
-            let frames: Vec<FrameRecord> = recs.iter().filter(|(s, _)| *s == split).map(|(_, f)| f.clone()).collect();
+        for (split, frames) in recs {
+            let (first, count) = plan.starts[&(split, scene.to_owned())];
             assert_eq!(frames.len(), count, "the plan and the work pass read the same table");
             for (k, chunk) in frames.chunks(opts.frames_per_file.max(1)).enumerate() {
-                let u = Unit { split, file: file_name(split, first + k), frames: chunk.to_vec() };
+                let u = Unit { split, file: file_name(split, first + k), frames: chunk };
                 let settings_str = settings_key(split, u.frames[0].dataset);
                 files_mine += 1;
                 if valid_marker(&dir, &u.file, Some(&settings_str), Some(&unit_inputs(&u))).is_some() {
@@ -381,15 +374,15 @@ pub fn run_on_manifests(
         }
         Ok(())
     };
-    // One scene's used frames at a time, in row order.
-    let mut current: Option<(String, Vec<(Split, FrameRecord)>)> = None;
+    // One scene's used frames at a time, per split in row order.
+    let mut current: Option<(String, BTreeMap<Split, Vec<FrameRecord>>)> = None;
     let mut finished = BTreeSet::new();
-    let mut row = 0;
+    let mut next_row = 0;
     for batch in ingest::table::stream_frames(&frames_path)? {
         for f in batch? {
-            let splits: Vec<Split> = used.iter().filter(|(_, flags)| flags[row]).map(|(&s, _)| s).collect();
-            row += 1;
-            if splits.is_empty() {
+            let row = next_row;
+            next_row += 1;
+            if !used.values().any(|flags| flags[row]) {
                 continue;
             }
             if current.as_ref().is_some_and(|(s, _)| *s != f.scene) {
@@ -403,8 +396,12 @@ pub fn run_on_manifests(
                     format!("scene `{}` appears in two runs of rows: not written by ingest; rerun it", f.scene),
                 ));
             }
-            let entry = current.get_or_insert_with(|| (f.scene.clone(), Vec::new()));
-            entry.1.extend(splits.into_iter().map(|s| (s, f.clone())));
+            let by_split = &mut current.get_or_insert_with(|| (f.scene.clone(), BTreeMap::new())).1;
+            for (&split, flags) in &used {
+                if flags[row] {
+                    by_split.entry(split).or_default().push(f.clone());
+                }
+            }
         }
     }
     if let Some((scene, recs)) = current {
