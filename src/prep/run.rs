@@ -315,6 +315,7 @@ fn settings_for(
 
 pub fn run(root: &Path, work: &Path, opts: &PrepareOptions) -> Result<PrepareSummary> {
     let t0 = std::time::Instant::now();
+    // Before ingest, so that a wrong flag fails at once.
     check_shard(opts.shard)?;
     pairs::run(root, work, &opts.pairs)?;
     run_on_manifests(root, work, opts, t0)
