@@ -90,6 +90,46 @@ impl Fnv {
     }
 }
 
+/// FNV-1a over a byte stream's whole 8-byte (little-endian) words, then its last
+/// `len % 8` bytes one by one, fed in pieces of any size: a file hashes the same
+/// whether read back in blocks or seen as it is written.
+#[derive(Clone, Debug, Default)]
+pub struct WordHasher {
+    h: Fnv,
+    carry: [u8; 8],
+    held: usize,
+    len: u64,
+}
+
+impl WordHasher {
+    pub fn update(&mut self, mut b: &[u8]) {
+        self.len += b.len() as u64;
+        if self.held > 0 {
+            let take = (8 - self.held).min(b.len());
+            self.carry[self.held..self.held + take].copy_from_slice(&b[..take]);
+            self.held += take;
+            b = &b[take..];
+            if self.held < 8 {
+                return;
+            }
+            self.h.word(u64::from_le_bytes(self.carry));
+            self.held = 0;
+        }
+        let words = b.chunks_exact(8);
+        let tail = words.remainder();
+        words.for_each(|w| self.h.word(u64::from_le_bytes(w.try_into().expect("8 bytes"))));
+        self.carry[..tail.len()].copy_from_slice(tail);
+        self.held = tail.len();
+    }
+
+    /// (bytes seen, hash as 16 hex digits).
+    pub fn finish(&self) -> (u64, String) {
+        let mut h = self.h;
+        h.bytes(&self.carry[..self.held]);
+        (self.len, h.hex())
+    }
+}
+
 pub(crate) fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(format!(".tmp-{}", std::process::id()));
@@ -111,5 +151,25 @@ mod tests {
         assert_eq!(std::fs::read(&p).unwrap(), b"abc", "old content kept");
         let names: Vec<_> = std::fs::read_dir(p.parent().unwrap()).unwrap().collect();
         assert_eq!(names.len(), 1, "temporary removed");
+    }
+
+    #[test]
+    fn word_hash_does_not_depend_on_how_the_stream_is_cut() {
+        let bytes: Vec<u8> = (0..1000usize).map(|i| (i * 31 % 251) as u8).collect();
+        for len in [0usize, 5, 8, 13, 1000] {
+            let b = &bytes[..len];
+            // By definition: whole words, then the tail byte by byte.
+            let mut h = Fnv::default();
+            let words = b.chunks_exact(8);
+            let tail = words.remainder();
+            words.for_each(|w| h.word(u64::from_le_bytes(w.try_into().unwrap())));
+            h.bytes(tail);
+            let want = (len as u64, h.hex());
+            for piece in [1usize, 3, 8, 11, 1000] {
+                let mut w = WordHasher::default();
+                b.chunks(piece).for_each(|c| w.update(c));
+                assert_eq!(w.finish(), want, "len {len}, pieces of {piece}");
+            }
+        }
     }
 }

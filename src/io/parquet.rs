@@ -59,8 +59,11 @@ impl TableBuilder {
         name: &str,
         v: impl IntoIterator<Item = L>,
     ) -> Self {
-        let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
-        for row in v {
+        // Sized up front: growing a shard's multi-MB value buffer copies it repeatedly.
+        let rows: Vec<L> = v.into_iter().collect();
+        let total = rows.iter().map(|r| r.as_ref().len()).sum();
+        let mut b = ListBuilder::with_capacity(PrimitiveBuilder::<T>::with_capacity(total), rows.len());
+        for row in rows {
             b.values().append_slice(row.as_ref());
             b.append(true);
         }
@@ -119,7 +122,7 @@ fn props(schema: &Schema, row_group: usize) -> WriterProperties {
 pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result<()> {
     let mut w = StreamingWriter::create(path, batch.schema(), row_group)?;
     w.write(batch)?;
-    w.finish()
+    w.finish().map(|_| ())
 }
 
 /// A Parquet file written batch by batch (each `write` flushes a row group, so memory
@@ -127,7 +130,25 @@ pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result
 pub struct StreamingWriter {
     path: std::path::PathBuf,
     tmp: std::path::PathBuf,
-    w: Option<ArrowWriter<std::fs::File>>,
+    w: Option<ArrowWriter<HashedFile>>,
+}
+
+/// A file that hashes what is written to it, so that a finished shard's checksum needs
+/// no second read.
+struct HashedFile {
+    file: std::fs::File,
+    hash: crate::io::WordHasher,
+}
+
+impl std::io::Write for HashedFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hash.update(&buf[..n]);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
 }
 
 impl StreamingWriter {
@@ -136,23 +157,50 @@ impl StreamingWriter {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
         let tmp = crate::io::tmp_path(path);
-        let f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let props = props(&schema, row_group);
-        let w = ArrowWriter::try_new(f, schema, Some(props)).map_err(|e| pq_err(path, e))?;
+        let sink = HashedFile { file, hash: Default::default() };
+        let w = ArrowWriter::try_new(sink, schema, Some(props)).map_err(|e| pq_err(path, e))?;
         Ok(StreamingWriter { path: path.to_owned(), tmp, w: Some(w) })
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         let w = self.w.as_mut().expect("not finished");
-        w.write(batch).map_err(|e| pq_err(&self.path, e))?;
-        w.flush().map_err(|e| pq_err(&self.path, e))
+        // Row by row: the writer's level and index buffers then hold one row's values
+        // (a few MB, reused from the heap) instead of the whole group's, which glibc
+        // would map fresh, page-faulting every page, for every column of every group.
+        for i in 0..batch.num_rows() {
+            w.write(&batch.slice(i, 1)).map_err(|e| pq_err(&self.path, e))?;
+        }
+        w.flush().map_err(|e| pq_err(&self.path, e))?;
+        start_writeback(&w.inner().file);
+        Ok(())
     }
 
-    pub fn finish(mut self) -> Result<()> {
-        let f = self.w.take().expect("not finished").into_inner().map_err(|e| pq_err(&self.path, e))?;
-        f.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
+    /// Closes, syncs and renames the file; returns its size and [`crate::io::WordHasher`] hash.
+    pub fn finish(mut self) -> Result<(u64, String)> {
+        let sink = self.w.take().expect("not finished").into_inner().map_err(|e| pq_err(&self.path, e))?;
+        sink.file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        Ok(sink.hash.finish())
     }
+}
+
+/// Asks the kernel to start writing the file's dirty pages now, without waiting: the
+/// final fsync then waits for the last row group only, not for the whole shard, which
+/// otherwise stalls both cores for a quarter of a second per shard.
+fn start_writeback(f: &std::fs::File) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a plain syscall on an open descriptor; it reads no memory of ours. Its
+        // result is advisory: on failure fsync in `finish` still does all the work.
+        unsafe {
+            libc::sync_file_range(f.as_raw_fd(), 0, 0, libc::SYNC_FILE_RANGE_WRITE);
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = f;
 }
 
 impl Drop for StreamingWriter {

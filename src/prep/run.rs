@@ -7,7 +7,7 @@
 //! gets a `.done` marker (frames, size, hash, settings): a rerun skips units with a
 //! valid marker and redoes the rest. The index is built from the markers.
 
-use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSource, PrepConfig};
+use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSource, PrepConfig, PreparedFrame};
 use super::shard;
 use crate::error::{Error, Result};
 use crate::ingest::{self, load, Dataset, FrameRecord, Reject};
@@ -77,29 +77,19 @@ pub struct Marker {
     pub rejects: Vec<(String, i64, String)>,
 }
 
-/// Size and FNV-1a (over 8-byte words) of a file, streamed: shard files are hundreds of
-/// MB and must not be held in memory to be checked.
+/// Size and word-wise FNV-1a ([`crate::io::WordHasher`]) of a file, streamed: shard
+/// files are hundreds of MB and must not be held in memory to be checked.
 fn file_hash(path: &Path) -> Result<(u64, String)> {
     use std::io::Read;
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut h = crate::io::Fnv::default();
+    let mut h = crate::io::WordHasher::default();
     let mut buf = vec![0u8; 1 << 20];
-    let (mut len, mut fill) = (0u64, 0usize);
     loop {
-        let n = f.read(&mut buf[fill..]).map_err(|e| Error::io(path, e))?;
-        fill += n;
-        len += n as u64;
-        // Hash whole words; carry a partial word over to the next read.
-        let whole = if n == 0 { fill } else { fill - fill % 8 };
-        let words = buf[..whole].chunks_exact(8);
-        let tail = words.remainder();
-        words.for_each(|w| h.word(u64::from_le_bytes(w.try_into().expect("8 bytes"))));
-        h.bytes(tail);
-        buf.copy_within(whole..fill, 0);
-        fill -= whole;
+        let n = f.read(&mut buf).map_err(|e| Error::io(path, e))?;
         if n == 0 {
-            return Ok((len, h.hex()));
+            return Ok(h.finish());
         }
+        h.update(&buf[..n]);
     }
 }
 
@@ -441,51 +431,59 @@ fn write_unit(
 ) -> Result<Marker> {
     let path = dir.join(&u.file);
     remove_stale_temporaries(dir, &u.file)?;
-    let mut writer: Option<StreamingWriter> = None;
     let mut done = Vec::new();
     let mut rejects = Vec::new();
-    let mut pending: Option<Vec<super::frame::PreparedFrame>> = None;
-    let write = |w: &mut Option<StreamingWriter>, frames: Vec<super::frame::PreparedFrame>| -> Result<()> {
-        let batch = shard::to_batch(&frames)?;
-        if w.is_none() {
-            *w = Some(StreamingWriter::create(&path, batch.schema(), row_group)?);
-        }
-        w.as_mut().expect("created").write(&batch)
-    };
-    for chunk in u.frames.chunks(row_group.max(1)) {
-        // Encoding of the previous row group overlaps the next group's compute.
-        let (results, wrote) = rayon::join(
-            || -> Vec<_> {
-                chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect()
-            },
-            || pending.take().map(|b| write(&mut writer, b)).transpose(),
-        );
-        wrote?;
-        let mut ok = Vec::new();
-        for (rec, res) in chunk.iter().zip(results) {
-            progress.inc(1);
-            match res {
-                Ok(p) => ok.push(p),
-                Err(e) => {
-                    let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(rec));
-                    rejects.push((at, rec.frame_id, e.to_string()))
+    // Encoding runs on a thread of its own, one row group behind the compute, so that no
+    // core idles at a row group's end waiting for the other to finish its share.
+    let (bytes, fnv64) = std::thread::scope(|s| -> Result<(u64, String)> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<PreparedFrame>>(1);
+        let encoder = s.spawn(|| -> Result<(u64, String)> {
+            let mut writer: Option<StreamingWriter> = None;
+            for frames in rx {
+                let batch = shard::to_batch(&frames)?;
+                drop(frames);
+                let w = match &mut writer {
+                    Some(w) => w,
+                    None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
+                };
+                w.write(&batch)?;
+            }
+            match writer {
+                Some(w) => w.finish(),
+                // Every frame failed: an empty table keeps the unit accounted for.
+                None => {
+                    let empty = shard::to_batch(&[])?;
+                    let mut w = StreamingWriter::create(&path, empty.schema(), row_group)?;
+                    w.write(&empty)?;
+                    w.finish()
+                }
+            }
+        });
+        for chunk in u.frames.chunks(row_group.max(1)) {
+            let results: Vec<_> =
+                chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect();
+            let mut ok = Vec::new();
+            for (rec, res) in chunk.iter().zip(results) {
+                progress.inc(1);
+                match res {
+                    Ok(p) => ok.push(p),
+                    Err(e) => {
+                        let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(rec));
+                        rejects.push((at, rec.frame_id, e.to_string()))
+                    }
+                }
+            }
+            if !ok.is_empty() {
+                done.extend(ok.iter().map(|p| (p.scene.clone(), p.sequence.clone(), p.frame_id)));
+                if tx.send(ok).is_err() {
+                    // The encoder stopped on an error, which its join returns.
+                    break;
                 }
             }
         }
-        if !ok.is_empty() {
-            done.extend(ok.iter().map(|p| (p.scene.clone(), p.sequence.clone(), p.frame_id)));
-            pending = Some(ok);
-        }
-    }
-    if let Some(b) = pending {
-        write(&mut writer, b)?;
-    }
-    match writer {
-        Some(w) => w.finish()?,
-        // Every frame failed: an empty table keeps the unit accounted for.
-        None => write_table(&path, &shard::to_batch(&[])?, row_group)?,
-    }
-    let (bytes, fnv64) = file_hash(&path)?;
+        drop(tx);
+        encoder.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    })?;
     let m = Marker {
         file: u.file.clone(),
         split: u.split,
