@@ -22,6 +22,14 @@ impl Intrinsics {
     }
 }
 
+/// `x.floor() as i64` (saturating, NaN to 0) without the libm call that baseline x86-64
+/// (no SSE4.1) compiles `floor` to: the grids and texturing call it per point or pixel.
+#[inline]
+pub fn ifloor(x: f64) -> i64 {
+    let i = x as i64;
+    i.saturating_sub(((i as f64) > x) as i64)
+}
+
 /// A rigid 4x4 camera-to-world transform, f64.
 pub type Pose = Matrix4<f64>;
 
@@ -66,6 +74,17 @@ pub fn pose_3x4_row_major(p: &Pose) -> [f64; 12] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ifloor_is_floor_then_a_saturating_cast() {
+        let xs = [0.0, -0.0, 0.5, -0.5, -1.0, 2.999_999, -2.000_001, 1e300, -1e300, f64::INFINITY, f64::NAN, -9.3e18];
+        for x in xs {
+            assert_eq!(ifloor(x), x.floor() as i64, "{x}");
+        }
+        for x in [0.3f32, -0.3, 7.0, -7.0, 1e-30, -1e-30] {
+            assert_eq!(ifloor(x as f64), x.floor() as i64, "{x}");
+        }
+    }
     use nalgebra::Vector3;
 
     /// Axis-angle in radians, as these cases were written.

@@ -125,8 +125,9 @@ pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result
     w.finish().map(|_| ())
 }
 
-/// A Parquet file written batch by batch (each `write` flushes a row group, so memory
-/// stays bounded), under a temporary name until `finish` renames it into place.
+/// A Parquet file written batch by batch in row groups of `row_group` rows however the
+/// batches are cut (memory stays that of a group), under a temporary name until
+/// `finish` renames it into place.
 pub struct StreamingWriter {
     path: std::path::PathBuf,
     tmp: std::path::PathBuf,
@@ -172,7 +173,6 @@ impl StreamingWriter {
         for i in 0..batch.num_rows() {
             w.write(&batch.slice(i, 1)).map_err(|e| pq_err(&self.path, e))?;
         }
-        w.flush().map_err(|e| pq_err(&self.path, e))?;
         start_writeback(&w.inner().file);
         Ok(())
     }
@@ -187,7 +187,7 @@ impl StreamingWriter {
 }
 
 /// Asks the kernel to start writing the file's dirty pages now, without waiting: the
-/// final fsync then waits for the last row group only, not for the whole shard, which
+/// final fsync then waits for the last rows only, not for the whole shard, which
 /// otherwise stalls both cores for a quarter of a second per shard.
 fn start_writeback(f: &std::fs::File) {
     #[cfg(target_os = "linux")]

@@ -2,6 +2,7 @@
 //! `grid_subsampling`, float32, output in libstdc++ `unordered_map` iteration order so
 //! level-1/2 points match the reference bit for bit) and Open3D-style voxel centroids.
 
+use crate::geom::ifloor;
 use std::collections::HashMap;
 
 const NIL: usize = usize::MAX;
@@ -113,7 +114,7 @@ pub fn grid_subsample(points: &[[f32; 3]], dl: f32) -> Vec<[f32; 3]> {
     let mut keys = Vec::new();
     let mut sums: Vec<([f32; 3], u32)> = Vec::new();
     for p in points {
-        let i: [u64; 3] = std::array::from_fn(|c| ((p[c] - origin[c]) / dl).floor() as u64);
+        let i: [u64; 3] = std::array::from_fn(|c| ifloor(((p[c] - origin[c]) / dl) as f64).max(0) as u64);
         let key = i[0] + nx * i[1] + nx * ny * i[2];
         let s = *slot.entry(key).or_insert_with(|| {
             keys.push(key);

@@ -9,6 +9,7 @@
 //! contiguous run of cells overlapping [x - r, x + r]. On 128x128 RGB-D clouds this is
 //! several times faster than KD-tree radius queries (docs/BENCHMARKS.md), and exact.
 
+use crate::geom::ifloor;
 use rayon::prelude::*;
 
 /// A dense index table: `width` columns per query row, padded with `shadow` (= the
@@ -41,6 +42,8 @@ pub struct CellGrid {
     avx512: bool,
 }
 
+/// The nearest-only search's first, smaller scan radius, relative to r.
+const NEAR_FIRST: f32 = 0.25;
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
 const MAX_DIM: usize = 512;
 /// Cells per radius. Halving the cells scans less volume but more, shorter runs; on
@@ -103,7 +106,7 @@ impl CellGrid {
 
     fn cell_of(&self, p: &[f32; 3]) -> usize {
         let i: [usize; 3] = std::array::from_fn(|c| {
-            (((p[c] - self.origin[c]) / self.cell).floor() as isize).clamp(0, self.dims[c] as isize - 1) as usize
+            (ifloor(((p[c] - self.origin[c]) / self.cell) as f64) as isize).clamp(0, self.dims[c] as isize - 1) as usize
         });
         i[0] + self.dims[0] * (i[1] + self.dims[1] * i[2])
     }
@@ -149,7 +152,7 @@ impl CellGrid {
                 f32::from_bits((b >> 32) as u32) * (1.0 + MARGIN) + f32::MIN_POSITIVE
             }
         };
-        self.scan(q, r, bound, |a, b| {
+        let visit = |a, b| {
             let run = self.run(a, b);
             #[cfg(target_arch = "x86_64")]
             if self.avx512 {
@@ -157,7 +160,17 @@ impl CellGrid {
                 return best.set(best.get().min(unsafe { run.nearest_avx512(q, r2) }));
             }
             best.set(best.get().min(run.nearest(q, r2)))
-        });
+        };
+        // The nearest support usually lies well inside r: first scan only the cells
+        // within r·NEAR_FIRST of q. A support found nearer than that is the nearest of
+        // all, ties included (any support as near lies in those cells too).
+        let near = r * NEAR_FIRST;
+        self.scan(q, near, &bound, &visit);
+        let b = best.get();
+        if b != u64::MAX && f32::from_bits((b >> 32) as u32) < near * near * (1.0 - MARGIN) {
+            return Some(b);
+        }
+        self.scan(q, r, bound, visit);
         (best.get() != u64::MAX).then(|| best.get())
     }
 
@@ -169,8 +182,8 @@ impl CellGrid {
         // Cell ranges overlapping [q - r, q + r] per axis (clamped to the grid), with a
         // margin far above f32 rounding so that no support within r is skipped.
         let span = |c: usize| {
-            let lo = ((q[c] - r - self.origin[c]) / self.cell - MARGIN).floor() as isize;
-            let hi = ((q[c] + r - self.origin[c]) / self.cell + MARGIN).floor() as isize;
+            let lo = ifloor(((q[c] - r - self.origin[c]) / self.cell - MARGIN) as f64) as isize;
+            let hi = ifloor(((q[c] + r - self.origin[c]) / self.cell + MARGIN) as f64) as isize;
             (lo.max(0), hi.min(d[c] - 1))
         };
         let ((x0, x1), (y0, y1), (z0, z1)) = (span(0), span(1), span(2));
@@ -183,7 +196,7 @@ impl CellGrid {
             let g = (lo - q[c]).max(q[c] - (lo + self.cell)).max(0.0);
             g * g
         };
-        let own = |c: usize| (((q[c] - self.origin[c]) / self.cell).floor() as isize).clamp(0, d[c] - 1);
+        let own = |c: usize| (ifloor(((q[c] - self.origin[c]) / self.cell) as f64) as isize).clamp(0, d[c] - 1);
         let (yq, zq) = (own(1), own(2));
         let own_row = [(yq, zq)].into_iter().filter(|&(y, z)| (y0..=y1).contains(&y) && (z0..=z1).contains(&z));
         let others = (z0..=z1).flat_map(|z| (y0..=y1).map(move |y| (y, z))).filter(|&(y, z)| (y, z) != (yq, zq));
@@ -462,6 +475,33 @@ mod tests {
             supports.iter().enumerate().map(|(i, s)| (sq(s, q), i as i32)).filter(|&(d, _)| d < r * r).collect();
         v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         v.into_iter().map(|x| x.1).collect()
+    }
+
+    #[test]
+    fn nearest_matches_brute_force_inside_and_beyond_the_first_scan() {
+        // Quantised coordinates make ties; queries off the supports put the nearest at
+        // every distance up to r, so both the first (r / 4) scan and the full one answer.
+        let mut rng = crate::rng::Rng::new(11);
+        let mut q = |n: usize, step: f64| -> Vec<[f32; 3]> {
+            (0..n).map(|_| std::array::from_fn(|_| ((rng.range(0.0, 0.5) / step).round() * step) as f32)).collect()
+        };
+        let supports = q(2000, 0.01);
+        let queries = q(3000, 0.0025);
+        for r in [0.05f32, 0.1] {
+            let got = knn_within(&supports, &queries, r, 1);
+            let (mut first, mut second) = (0, 0);
+            for (i, p) in queries.iter().enumerate() {
+                let b = brute(&supports, p, r);
+                let want = b.first().copied().unwrap_or(supports.len() as i32);
+                assert_eq!(got.idx[i], want, "r {r} query {i}");
+                match b.first() {
+                    Some(&j) if sq(&supports[j as usize], p) < (r * NEAR_FIRST).powi(2) => first += 1,
+                    Some(_) => second += 1,
+                    None => {}
+                }
+            }
+            assert!(first > 100 && second > 100, "both scans exercised at r {r}: {first} / {second}");
+        }
     }
 
     #[test]

@@ -97,16 +97,19 @@ fn marker_path(dir: &Path, file: &str) -> PathBuf {
     dir.join(format!("{file}.done"))
 }
 
-/// A marker whose file still has the recorded size and hash, made with these settings
-/// from these inputs (None for either skips that check).
-fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&str>) -> Option<Marker> {
+/// A marker whose file still has the recorded size (and, with `hash`, the recorded
+/// hash), made with these settings from these inputs (None for either skips that check).
+fn valid_marker(dir: &Path, file: &str, settings: Option<&str>, inputs: Option<&str>, hash: bool) -> Option<Marker> {
     let m: Marker = crate::io::read_json(&marker_path(dir, file)).ok()?;
     let same = |want: Option<&str>, got: &str| want.is_none_or(|w| w == got);
     if !(same(settings, &m.settings) && same(inputs, &m.inputs)) {
         return None;
     }
-    let (len, hash) = file_hash(&dir.join(file)).ok()?;
-    (m.bytes == len && m.fnv64 == hash).then_some(m)
+    if !hash {
+        return (std::fs::metadata(dir.join(file)).ok()?.len() == m.bytes).then_some(m);
+    }
+    let (len, fnv) = file_hash(&dir.join(file)).ok()?;
+    (m.bytes == len && m.fnv64 == fnv).then_some(m)
 }
 
 /// Paths, sizes and mtimes of the files a unit reads.
@@ -352,7 +355,7 @@ pub fn run_on_manifests(
                 let u = Unit { split, file: file_name(split, first + k), frames: chunk };
                 let settings_str = settings_key(split, u.frames[0].dataset);
                 files_mine += 1;
-                if valid_marker(&dir, &u.file, Some(&settings_str), Some(&unit_inputs(&u))).is_some() {
+                if valid_marker(&dir, &u.file, Some(&settings_str), Some(&unit_inputs(&u)), true).is_some() {
                     progress.inc(u.frames.len() as u64);
                     continue;
                 }
@@ -433,10 +436,13 @@ fn write_unit(
     remove_stale_temporaries(dir, &u.file)?;
     let mut done = Vec::new();
     let mut rejects = Vec::new();
-    // Encoding runs on a thread of its own, one row group behind the compute, so that no
-    // core idles at a row group's end waiting for the other to finish its share.
+    // Encoding runs on a thread of its own, a few frames behind the compute, so that no
+    // core idles while the other finishes its share of a step, nor at the unit's end for
+    // more than a few frames' encoding. The file does not depend on this cut (row groups
+    // are `row_group` rows whatever the batches).
     let (bytes, fnv64) = std::thread::scope(|s| -> Result<(u64, String)> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<PreparedFrame>>(1);
+        let step = rayon::current_num_threads().max(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<PreparedFrame>>(row_group.div_ceil(step));
         let encoder = s.spawn(|| -> Result<(u64, String)> {
             let mut writer: Option<StreamingWriter> = None;
             for frames in rx {
@@ -459,7 +465,7 @@ fn write_unit(
                 }
             }
         });
-        for chunk in u.frames.chunks(row_group.max(1)) {
+        for chunk in u.frames.chunks(step) {
             let results: Vec<_> =
                 chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect();
             let mut ok = Vec::new();
@@ -529,7 +535,8 @@ pub enum IndexState {
 }
 
 /// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from the markers of the
-/// planned files, each checked against its file's size and hash. Writes nothing while some
+/// planned files, each checked against its file's size: re-hashing every shard of the
+/// dataset at the end of every runner would read it all again (`verify` does that). Writes nothing while some
 /// planned file is unfinished; markers outside the plan (an earlier layout) are ignored.
 pub fn merge_index(work: &Path) -> Result<IndexState> {
     let dir = shards_dir(work);
@@ -537,7 +544,7 @@ pub fn merge_index(work: &Path) -> Result<IndexState> {
     let mut markers = Vec::new();
     let mut missing = Vec::new();
     for f in &plan {
-        match valid_marker(&dir, f, None, None) {
+        match valid_marker(&dir, f, None, None, false) {
             Some(m) => markers.push(m),
             None => missing.push(f.clone()),
         }
@@ -576,7 +583,7 @@ pub fn verify(work: &Path) -> Result<String> {
     }
     let mut problems = Vec::new();
     for (file, entries) in &by_file {
-        if valid_marker(&dir, file, None, None).is_none() {
+        if valid_marker(&dir, file, None, None, true).is_none() {
             problems.push(format!("{}: no marker, or size or hash differs from it", dir.join(file).display()));
             continue;
         }

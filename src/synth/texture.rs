@@ -1,6 +1,7 @@
 //! Procedural surface textures, evaluated in surface coordinates (metres) so feature size
 //! is physical and independent of image resolution.
 
+use crate::geom::ifloor;
 use crate::rng::Rng;
 
 pub type Rgb = [f64; 3];
@@ -63,13 +64,13 @@ impl Material {
         let [c0, c1, c2] = self.colors;
         let base = match self.pattern {
             Pattern::Checker => {
-                if (floor(x) + floor(y)).rem_euclid(2) == 0 {
+                if (ifloor(x) + ifloor(y)).rem_euclid(2) == 0 {
                     c0
                 } else {
                     c1
                 }
             }
-            Pattern::Stripes => self.colors[floor(x).rem_euclid(3) as usize],
+            Pattern::Stripes => self.colors[ifloor(x).rem_euclid(3) as usize],
             Pattern::Marble => {
                 let t = 0.5 + 0.5 * (std::f64::consts::TAU * x + 5.0 * fbm(x, y, self.seed)).sin();
                 let m = mix(c0, c1, t);
@@ -81,9 +82,9 @@ impl Material {
             }
             Pattern::Tiles => {
                 // Running-bond rows so grout lines are not one global grid.
-                let row = floor(y);
+                let row = ifloor(y);
                 let xs = x + 0.5 * row.rem_euclid(2) as f64;
-                let col = floor(xs);
+                let col = ifloor(xs);
                 let (fx, fy) = (xs - col as f64, y - row as f64);
                 let edge = fx.min(1.0 - fx).min(fy.min(1.0 - fy));
                 if edge < 0.06 {
@@ -103,14 +104,6 @@ impl Material {
             1.0 - GRAIN_AMPLITUDE + 2.0 * GRAIN_AMPLITUDE * value_noise(u / GRAIN, v / GRAIN, self.seed ^ 0x9e37_79b9);
         base.map(|ch| (ch * g).clamp(0.0, 1.0))
     }
-}
-
-/// `x.floor()` as an integer without the libm call that baseline x86-64 (no SSE4.1)
-/// compiles `f64::floor` to; texturing calls it several times per pixel.
-#[inline]
-fn floor(x: f64) -> i64 {
-    let i = x as i64;
-    i - ((i as f64) > x) as i64
 }
 
 fn mix(a: Rgb, b: Rgb, t: f64) -> Rgb {
@@ -151,7 +144,7 @@ fn hash01(ix: i64, iy: i64, seed: u32) -> f64 {
 
 /// Smoothly interpolated lattice noise in [0, 1].
 fn value_noise(x: f64, y: f64, seed: u32) -> f64 {
-    let (ix, iy) = (floor(x), floor(y));
+    let (ix, iy) = (ifloor(x), ifloor(y));
     let (tx, ty) = (smoothstep(0.0, 1.0, x - ix as f64), smoothstep(0.0, 1.0, y - iy as f64));
     let a = hash01(ix, iy, seed);
     let b = hash01(ix + 1, iy, seed);
