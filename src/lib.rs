@@ -3,6 +3,7 @@
 
 pub mod alloc;
 pub mod bench;
+mod cpu;
 pub mod depth;
 pub mod error;
 pub mod eval;

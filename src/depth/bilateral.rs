@@ -45,6 +45,7 @@ fn floor_small(x: f32) -> i32 {
     ((x - 0.5) + MAGIC).to_bits() as i32 - MAGIC.to_bits() as i32
 }
 
+crate::cpu::avx2_dispatch! {
 /// Filters a row-major image of width `w` into `out`.
 pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f64, out: &mut [f32]) {
     let (lo, hi) = src.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
@@ -151,6 +152,7 @@ pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f6
             *d = c + s / (ws + 1.0);
         }
     }
+}
 }
 
 #[cfg(test)]

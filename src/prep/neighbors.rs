@@ -46,12 +46,16 @@ pub struct CellGrid {
 const NEAR_FIRST: f32 = 0.25;
 /// Cells beyond this per axis fall back to coarser cells (far outliers stretch the box).
 const MAX_DIM: usize = 512;
-/// Cells per radius. Halving the cells scans less volume but more, shorter runs; on
-/// 128x128 clouds that was not faster (docs/BENCHMARKS.md).
+/// Cells per radius for radius searches. Smaller cells scan less volume but more, shorter
+/// runs; on 128x128 clouds 1.5 and 2 were 10-30 % slower (docs/BENCHMARKS.md).
 const SUB: f32 = 1.0;
+/// Cells per radius for nearest-only searches, which stop early: there smaller cells
+/// were faster (1.5: up and p2i tables 25 % faster than with 1).
+const SUB_NEAREST: f32 = 1.5;
 
 impl CellGrid {
-    pub fn new(points: &[[f32; 3]], r: f32) -> Self {
+    /// A grid for searches of radius `r`, `sub` cells per radius.
+    pub fn new(points: &[[f32; 3]], r: f32, sub: f32) -> Self {
         let mut mn = [f32::INFINITY; 3];
         let mut mx = [f32::NEG_INFINITY; 3];
         for p in points {
@@ -65,7 +69,7 @@ impl CellGrid {
             mx = [0.0; 3];
         }
         let extent = (0..3).map(|c| mx[c] - mn[c]).fold(0.0f32, f32::max);
-        let cell = (r / SUB).max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
+        let cell = (r / sub).max(extent / MAX_DIM as f32).max(f32::MIN_POSITIVE);
         let dims: [usize; 3] = std::array::from_fn(|c| ((mx[c] - mn[c]) / cell) as usize + 1);
         let mut g = CellGrid {
             cell,
@@ -331,7 +335,7 @@ const MARGIN: f32 = 1e-3;
 /// For each query: the untruncated count within r and the first `keep` supports by
 /// (distance, index), padded with the shadow.
 fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (Vec<i32>, Vec<u32>) {
-    let grid = CellGrid::new(supports, r);
+    let grid = CellGrid::new(supports, r, SUB);
     let shadow = supports.len() as i32;
     let chunks: Vec<(Vec<i32>, Vec<u32>)> = queries
         .par_chunks(256)
@@ -362,7 +366,7 @@ fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (
 
 /// How many supports lie strictly within r of each query (for limit calibration).
 pub fn radius_counts(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32) -> Vec<u32> {
-    let grid = CellGrid::new(supports, r);
+    let grid = CellGrid::new(supports, r, SUB);
     queries
         .par_iter()
         .map_init(Vec::new, |buf, q| {
@@ -395,7 +399,7 @@ pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize)
     }
     if k == 1 {
         // Nearest only (p2i, up): a pruned scan.
-        let grid = CellGrid::new(supports, r);
+        let grid = CellGrid::new(supports, r, SUB_NEAREST);
         let idx = queries.par_iter().map(|q| grid.nearest(q, r).map_or(shadow, |k| (k & 0xffff_ffff) as i32)).collect();
         return IndexTable { width: 1, shadow, idx };
     }
