@@ -270,15 +270,16 @@ fn settings_for(
     // A frame that does not load is a reject of its shard; the calibration takes the next pair.
     for (a, b) in first_pairs {
         let cfg = base(a.dataset);
-        match [a, b].map(|f| load::load_frame(f).map(|l| conv_counts(f, &l, &cfg))) {
-            [Ok(ca), Ok(cb)] => {
+        let counts = |f: &FrameRecord| load::load_frame(f).map(|l| conv_counts(f, &l, &cfg));
+        match rayon::join(|| counts(a), || counts(b)) {
+            (Ok(ca), Ok(cb)) => {
                 let counts: Vec<Vec<u32>> = ca.into_iter().zip(cb).map(|(x, y)| [x, y].concat()).collect();
                 let lim = calibrate_limits(&counts);
                 calibrated = Some((a.dataset, [lim[0], lim[1], lim[2]]));
                 notes.push(format!("limits from {} frames {} and {}", a.sequence, a.frame_id, b.frame_id));
                 break;
             }
-            [ra, rb] => {
+            (ra, rb) => {
                 let e = ra.err().or(rb.err()).expect("one failed");
                 notes.push(format!("skipped pair {}/{}-{}: {e}", a.sequence, a.frame_id, b.frame_id));
             }
