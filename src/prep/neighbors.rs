@@ -38,8 +38,9 @@ pub struct CellGrid {
     /// indices, in cell order then index order.
     xyz: [Vec<f32>; 3],
     ids: Vec<u32>,
-    /// AVX-512F detected at run time (the compaction kernel).
+    /// AVX-512F and AVX2 detected at run time (the scan kernels).
     avx512: bool,
+    avx2: bool,
 }
 
 /// The nearest-only search's first, smaller scan radius, relative to r.
@@ -79,10 +80,12 @@ impl CellGrid {
             xyz: Default::default(),
             ids: Vec::new(),
             avx512: false,
+            avx2: false,
         };
         #[cfg(target_arch = "x86_64")]
         {
             g.avx512 = std::arch::is_x86_feature_detected!("avx512f");
+            g.avx2 = std::arch::is_x86_feature_detected!("avx2");
         }
         let n_cells = dims[0] * dims[1] * dims[2];
         let cells: Vec<usize> = points.iter().map(|p| g.cell_of(p)).collect();
@@ -131,6 +134,11 @@ impl CellGrid {
                     // SAFETY: `avx512` was set from runtime detection of AVX-512F.
                     return unsafe { run.within_avx512(q, r2, out) };
                 }
+                #[cfg(target_arch = "x86_64")]
+                if self.avx2 {
+                    // SAFETY: `avx2` was set from runtime detection of AVX2.
+                    return unsafe { run.within_avx2(q, r2, out) };
+                }
                 run.within(q, r2, out)
             },
         );
@@ -162,6 +170,11 @@ impl CellGrid {
             if self.avx512 {
                 // SAFETY: `avx512` was set from runtime detection of AVX-512F.
                 return best.set(best.get().min(unsafe { run.nearest_avx512(q, r2) }));
+            }
+            #[cfg(target_arch = "x86_64")]
+            if self.avx2 {
+                // SAFETY: `avx2` was set from runtime detection of AVX2.
+                return best.set(best.get().min(unsafe { run.nearest_avx2(q, r2) }));
             }
             best.set(best.get().min(run.nearest(q, r2)))
         };
@@ -322,7 +335,122 @@ impl Run<'_> {
         }
         best
     }
+
+    /// Keys of supports j..j + 8 (lanes past the run masked off) as two halves of 4, and
+    /// the mask of those below r2, as [`Run::keys16`] does with AVX2 only.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn keys8(&self, j: usize, q: &[f32; 3], r2: f32) -> ([std::arch::x86_64::__m256i; 2], u8) {
+        use std::arch::x86_64::*;
+        let n = self.ids.len();
+        assert!(j < n && self.xs.len() == n && self.ys.len() == n && self.zs.len() == n);
+        let live = (n - j).min(8);
+        let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32(live as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        // SAFETY: the masked loads read only lanes j..j + live, all in bounds (the others
+        // read as zero and are dropped from the mask below).
+        let (x, y, z, id) = unsafe {
+            (
+                _mm256_maskload_ps(self.xs.as_ptr().add(j), lanes),
+                _mm256_maskload_ps(self.ys.as_ptr().add(j), lanes),
+                _mm256_maskload_ps(self.zs.as_ptr().add(j), lanes),
+                _mm256_maskload_epi32(self.ids.as_ptr().add(j) as *const i32, lanes),
+            )
+        };
+        let (dx, dy, dz) = (
+            _mm256_sub_ps(x, _mm256_set1_ps(q[0])),
+            _mm256_sub_ps(y, _mm256_set1_ps(q[1])),
+            _mm256_sub_ps(z, _mm256_set1_ps(q[2])),
+        );
+        let d = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+        let below = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(d, _mm256_set1_ps(r2))) as u8;
+        let keep = below & ((1u16 << live) - 1) as u8;
+        let bits = _mm256_castps_si256(d);
+        let join = |id4: __m128i, d4: __m128i| {
+            _mm256_or_si256(_mm256_slli_epi64::<32>(_mm256_cvtepu32_epi64(d4)), _mm256_cvtepu32_epi64(id4))
+        };
+        let lo = join(_mm256_castsi256_si128(id), _mm256_castsi256_si128(bits));
+        let hi = join(_mm256_extracti128_si256::<1>(id), _mm256_extracti128_si256::<1>(bits));
+        ([lo, hi], keep)
+    }
+
+    /// [`Run::within`] 8 supports at a time with AVX2: the same keys, in some other order.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn within_avx2(&self, q: &[f32; 3], r2: f32, out: &mut Vec<u64>) {
+        use std::arch::x86_64::*;
+        // Room for every key plus one full 4-key store past the last.
+        out.reserve(self.ids.len() + 4);
+        for j in (0..self.ids.len()).step_by(8) {
+            let (keys, keep) = self.keys8(j, q, r2);
+            for (half, keys) in keys.into_iter().enumerate() {
+                let k4 = (keep >> (4 * half)) & 0xf;
+                // SAFETY: the load reads one table row (eight u32). The store writes 4 keys
+                // at len <= (length on entry) + j, inside the reserve; set_len covers only
+                // the keys packed to the front.
+                unsafe {
+                    let perm = _mm256_loadu_si256(COMPRESS4[k4 as usize].as_ptr().cast());
+                    let packed = _mm256_permutevar8x32_epi32(keys, perm);
+                    _mm256_storeu_si256(out.as_mut_ptr().add(out.len()).cast(), packed);
+                    out.set_len(out.len() + k4.count_ones() as usize);
+                }
+            }
+        }
+    }
+
+    /// [`Run::nearest`] 8 supports at a time with AVX2. Keys are below 2^63 (a distance's
+    /// sign bit is clear), so signed 64-bit comparisons order them.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn nearest_avx2(&self, q: &[f32; 3], r2: f32) -> u64 {
+        use std::arch::x86_64::*;
+        let none = _mm256_set1_epi64x(i64::MAX);
+        let mut best = none;
+        for j in (0..self.ids.len()).step_by(8) {
+            let (keys, keep) = self.keys8(j, q, r2);
+            for (half, keys) in keys.into_iter().enumerate() {
+                let k4 = (keep >> (4 * half)) & 0xf;
+                let sel =
+                    _mm256_cmpgt_epi64(_mm256_and_si256(_mm256_set1_epi64x(k4 as i64), BIT4), _mm256_setzero_si256());
+                let k = _mm256_blendv_epi8(none, keys, sel);
+                best = _mm256_blendv_epi8(best, k, _mm256_cmpgt_epi64(best, k));
+            }
+        }
+        let mut lanes = [0i64; 4];
+        // SAFETY: `lanes` holds four i64.
+        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), best) };
+        let m = lanes.into_iter().min().expect("four lanes");
+        if m == i64::MAX {
+            u64::MAX
+        } else {
+            m as u64
+        }
+    }
 }
+
+/// Per 4-bit lane mask: the permutation of eight u32 that packs the selected u64 lanes
+/// to the front, in order.
+#[cfg(target_arch = "x86_64")]
+static COMPRESS4: [[u32; 8]; 16] = {
+    let mut t = [[0u32; 8]; 16];
+    let mut m = 0;
+    while m < 16 {
+        let (mut lane, mut at) = (0, 0);
+        while lane < 4 {
+            if m & (1 << lane) != 0 {
+                t[m][2 * at] = 2 * lane as u32;
+                t[m][2 * at + 1] = 2 * lane as u32 + 1;
+                at += 1;
+            }
+            lane += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+/// Lane i of four u64 holds bit i: tests a 4-bit mask lane by lane.
+#[cfg(target_arch = "x86_64")]
+const BIT4: std::arch::x86_64::__m256i = unsafe { std::mem::transmute([1i64, 2, 4, 8]) };
 
 /// (distance bits, index): positive f32 bits order like the values.
 fn key(dist: f32, idx: u32) -> u64 {
@@ -540,33 +668,55 @@ mod tests {
     }
 
     #[test]
-    fn avx512_compaction_keeps_the_same_keys() {
+    fn simd_scans_keep_the_keys_of_the_scalar_scan() {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        {
+            type Within = fn(&Run, &[f32; 3], f32, &mut Vec<u64>);
+            type Nearest = fn(&Run, &[f32; 3], f32) -> u64;
+            // SAFETY (every closure): the kernel's instruction set is detected before it is listed.
+            let mut kernels: Vec<(&str, Within, Nearest)> = Vec::new();
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                kernels.push((
+                    "avx512",
+                    |r, q, r2, out| unsafe { r.within_avx512(q, r2, out) },
+                    |r, q, r2| unsafe { r.nearest_avx512(q, r2) },
+                ));
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                kernels.push((
+                    "avx2",
+                    |r, q, r2, out| unsafe { r.within_avx2(q, r2, out) },
+                    |r, q, r2| unsafe { r.nearest_avx2(q, r2) },
+                ));
+            }
+            if kernels.is_empty() {
+                eprintln!("skipped: neither AVX2 nor AVX-512F on this machine");
+            }
             let mut rng = crate::rng::Rng::new(3);
-            for n in [0usize, 1, 7, 15, 16, 17, 40, 100] {
+            for n in [0usize, 1, 3, 4, 5, 7, 8, 9, 15, 16, 17, 40, 100] {
                 let v = |rng: &mut crate::rng::Rng| (0..n).map(|_| rng.uniform() as f32).collect::<Vec<f32>>();
                 let (xs, ys, zs) = (v(&mut rng), v(&mut rng), v(&mut rng));
                 let ids: Vec<u32> = (0..n as u32).map(|i| i * 7 + 1).collect();
                 let run = Run { xs: &xs, ys: &ys, zs: &zs, ids: &ids };
-                let q = [0.5, 0.4, 0.6];
-                let (mut a, mut b) = (vec![9u64], vec![9u64]);
-                run.within(&q, 0.2, &mut a);
-                // SAFETY: AVX-512F was detected above.
-                unsafe { run.within_avx512(&q, 0.2, &mut b) };
-                assert_eq!(b[0], 9, "appended after what was there");
-                b.sort_unstable();
-                a.sort_unstable();
-                assert_eq!(a, b, "n = {n}");
-                // SAFETY: as above.
-                let nearest = unsafe { run.nearest_avx512(&q, 0.2) };
-                assert_eq!(nearest, run.nearest(&q, 0.2));
-                assert_eq!(nearest, a.get(1).copied().unwrap_or(u64::MAX), "n = {n}");
-                assert!(n < 40 || a.len() > 2, "some kept, n = {n}");
+                // The second query lies near the origin, where masked-off lanes read as 0.
+                for q in [[0.5, 0.4, 0.6], [0.05, 0.1, 0.0]] {
+                    let mut a = vec![9u64];
+                    run.within(&q, 0.2, &mut a);
+                    a.sort_unstable();
+                    assert!(n < 40 || a.len() > 2, "some kept, n = {n}");
+                    for (name, within, nearest) in &kernels {
+                        let mut b = vec![9u64];
+                        within(&run, &q, 0.2, &mut b);
+                        assert_eq!(b[0], 9, "{name}: appended after what was there");
+                        b.sort_unstable();
+                        assert_eq!(a, b, "{name}, n = {n}");
+                        let near = nearest(&run, &q, 0.2);
+                        assert_eq!(near, run.nearest(&q, 0.2), "{name}, n = {n}");
+                        assert_eq!(near, a.get(1).copied().unwrap_or(u64::MAX), "{name}, n = {n}");
+                    }
+                }
             }
-            return;
         }
-        eprintln!("skipped: no AVX-512F on this machine");
     }
 
     #[test]
