@@ -24,7 +24,7 @@ const SENS_CHUNK: usize = 32;
 pub fn decode_color(path: &Path) -> Result<image::RgbImage> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     image::load_from_memory(&bytes)
-        .map(|im| im.to_rgb8())
+        .map(|im| im.into_rgb8())
         .map_err(|e| Error::Image { path: path.to_owned(), reason: e.to_string() })
 }
 
