@@ -59,11 +59,8 @@ impl TableBuilder {
         name: &str,
         v: impl IntoIterator<Item = L>,
     ) -> Self {
-        // Sized up front: growing a shard's multi-MB value buffer copies it repeatedly.
-        let rows: Vec<L> = v.into_iter().collect();
-        let total = rows.iter().map(|r| r.as_ref().len()).sum();
-        let mut b = ListBuilder::with_capacity(PrimitiveBuilder::<T>::with_capacity(total), rows.len());
-        for row in rows {
+        let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
+        for row in v {
             b.values().append_slice(row.as_ref());
             b.append(true);
         }
@@ -125,9 +122,9 @@ pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result
     w.finish().map(|_| ())
 }
 
-/// A Parquet file written batch by batch in row groups of `row_group` rows however the
-/// batches are cut (memory stays that of a group), under a temporary name until
-/// `finish` renames it into place.
+/// A Parquet file written batch by batch in row groups of at most `row_group` rows, also
+/// ended by `flush` (memory stays that of a group), under a temporary name until `finish`
+/// renames it into place.
 pub struct StreamingWriter {
     path: std::path::PathBuf,
     tmp: std::path::PathBuf,
@@ -167,14 +164,27 @@ impl StreamingWriter {
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         let w = self.w.as_mut().expect("not finished");
-        // Row by row: the writer's level and index buffers then hold one row's values
-        // (a few MB, reused from the heap) instead of the whole group's, which glibc
-        // would map fresh, page-faulting every page, for every column of every group.
+        w.write(batch).map_err(|e| pq_err(&self.path, e))?;
+        start_writeback(&w.inner().file);
+        Ok(())
+    }
+
+    /// [`StreamingWriter::write`] one row at a time, for tables of large rows (a shard
+    /// frame holds millions of values): the writer's level and index buffers then hold one
+    /// row's values (a few MB, reused from the heap) instead of a whole group's, which glibc
+    /// would map fresh, page-faulting every page, for every column of every group.
+    pub fn write_rows(&mut self, batch: &RecordBatch) -> Result<()> {
+        let w = self.w.as_mut().expect("not finished");
         for i in 0..batch.num_rows() {
             w.write(&batch.slice(i, 1)).map_err(|e| pq_err(&self.path, e))?;
         }
         start_writeback(&w.inner().file);
         Ok(())
+    }
+
+    /// Ends the row group in progress (a no-op when it is empty).
+    pub fn flush(&mut self) -> Result<()> {
+        self.w.as_mut().expect("not finished").flush().map_err(|e| pq_err(&self.path, e))
     }
 
     /// Closes, syncs and renames the file; returns its size and [`crate::io::WordHasher`] hash.

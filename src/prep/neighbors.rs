@@ -4,9 +4,12 @@
 //! r², as the reference's nanoflann search. Order: by distance, ties by support index
 //! (canonical; the reference's unstable sort orders ties arbitrarily, docs/FORMATS.md).
 //!
-//! The search is a dense cell grid with cell = r (points sorted by cell, x fastest): a
-//! query scans, for each (y, z) cell row that can hold points within r, the one
-//! contiguous run of cells overlapping [x - r, x + r]. On 128x128 RGB-D clouds this is
+//! The search is a dense cell grid (points sorted by cell, x fastest; cell = r for radius
+//! searches, r / 1.5 for nearest-only ones): a query scans, for each (y, z) cell row that
+//! can hold points within r, the one contiguous run of cells overlapping [x - r, x + r].
+//! Nearest-only queries scan within r / 4 first and go on to r only when nothing is found
+//! that near. The runs' distances are computed 16 (AVX-512F) or 8 (AVX2) at a time where
+//! the CPU has it, with the scalar code's operations. On 128x128 RGB-D clouds this is
 //! several times faster than KD-tree radius queries (docs/BENCHMARKS.md), and exact.
 
 use crate::geom::ifloor;
@@ -385,8 +388,9 @@ impl Run<'_> {
             for (half, keys) in keys.into_iter().enumerate() {
                 let k4 = (keep >> (4 * half)) & 0xf;
                 // SAFETY: the load reads one table row (eight u32). The store writes 4 keys
-                // at len <= (length on entry) + j, inside the reserve; set_len covers only
-                // the keys packed to the front.
+                // at len <= (length on entry) + (supports scanned before this half) <=
+                // (length on entry) + run length, so inside the reserve of run length + 4;
+                // set_len covers only the keys packed to the front.
                 unsafe {
                     let perm = _mm256_loadu_si256(COMPRESS4[k4 as usize].as_ptr().cast());
                     let packed = _mm256_permutevar8x32_epi32(keys, perm);

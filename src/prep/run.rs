@@ -439,55 +439,80 @@ fn write_unit(
     let mut rejects = Vec::new();
     // Encoding runs on a thread of its own, a few frames behind the compute, so that no
     // core idles while the other finishes its share of a step, nor at the unit's end for
-    // more than a few frames' encoding. The file does not depend on this cut (row groups
-    // are `row_group` rows whatever the batches).
+    // more than a few frames' encoding. A row group still ends after every `row_group`
+    // frames of the unit, rejects included, as the file layout always had it.
+    enum Msg {
+        Frames(Vec<PreparedFrame>),
+        EndGroup,
+        Done,
+    }
     let (bytes, fnv64) = std::thread::scope(|s| -> Result<(u64, String)> {
         let step = rayon::current_num_threads().max(1);
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<PreparedFrame>>(row_group.div_ceil(step));
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Msg>(row_group.div_ceil(step));
         let encoder = s.spawn(|| -> Result<(u64, String)> {
             let mut writer: Option<StreamingWriter> = None;
-            for frames in rx {
-                let batch = shard::to_batch(&frames)?;
-                drop(frames);
-                let w = match &mut writer {
-                    Some(w) => w,
-                    None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
-                };
-                w.write(&batch)?;
-            }
-            match writer {
-                Some(w) => w.finish(),
-                // Every frame failed: an empty table keeps the unit accounted for.
-                None => {
-                    let empty = shard::to_batch(&[])?;
-                    let mut w = StreamingWriter::create(&path, empty.schema(), row_group)?;
-                    w.write(&empty)?;
-                    w.finish()
-                }
-            }
-        });
-        for chunk in u.frames.chunks(step) {
-            let results: Vec<_> =
-                chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect();
-            let mut ok = Vec::new();
-            for (rec, res) in chunk.iter().zip(results) {
-                progress.inc(1);
-                match res {
-                    Ok(p) => ok.push(p),
-                    Err(e) => {
-                        let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(rec));
-                        rejects.push((at, rec.frame_id, e.to_string()))
+            for msg in rx {
+                match msg {
+                    Msg::Frames(frames) => {
+                        let batch = shard::to_batch(&frames)?;
+                        drop(frames);
+                        let w = match &mut writer {
+                            Some(w) => w,
+                            None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
+                        };
+                        w.write_rows(&batch)?;
+                    }
+                    Msg::EndGroup => {
+                        if let Some(w) = &mut writer {
+                            w.flush()?;
+                        }
+                    }
+                    Msg::Done => {
+                        return match writer {
+                            Some(w) => w.finish(),
+                            // Every frame failed: an empty table keeps the unit accounted for.
+                            None => {
+                                let empty = shard::to_batch(&[])?;
+                                let mut w = StreamingWriter::create(&path, empty.schema(), row_group)?;
+                                w.write(&empty)?;
+                                w.finish()
+                            }
+                        };
                     }
                 }
             }
-            if !ok.is_empty() {
+            // The compute side stopped without `Done` (it panicked): the temporary file is
+            // dropped, never renamed into place.
+            Err(Error::Invalid(format!("{}: preparing the frames stopped before the end", path.display())))
+        });
+        'groups: for group in u.frames.chunks(row_group.max(1)) {
+            for chunk in group.chunks(step) {
+                let results: Vec<_> =
+                    chunk.par_iter().map(|rec| load::load_frame(rec).map(|f| prepare_frame(rec, &f, cfg))).collect();
+                let mut ok = Vec::new();
+                for (rec, res) in chunk.iter().zip(results) {
+                    progress.inc(1);
+                    match res {
+                        Ok(p) => ok.push(p),
+                        Err(e) => {
+                            let at = e.path().map(|p| p.display().to_string()).unwrap_or_else(|| source_path(rec));
+                            rejects.push((at, rec.frame_id, e.to_string()))
+                        }
+                    }
+                }
                 done.extend(ok.iter().map(|p| (p.scene.clone(), p.sequence.clone(), p.frame_id)));
-                if tx.send(ok).is_err() {
-                    // The encoder stopped on an error, which its join returns.
-                    break;
+                // A failed send, or a finished encoder, means it stopped on an error, which
+                // its join returns.
+                if (!ok.is_empty() && tx.send(Msg::Frames(ok)).is_err()) || encoder.is_finished() {
+                    break 'groups;
                 }
             }
+            if tx.send(Msg::EndGroup).is_err() {
+                break;
+            }
         }
+        // Ignored if the encoder already stopped: its own error is what join returns.
+        let _ = tx.send(Msg::Done);
         drop(tx);
         encoder.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))
     })?;
