@@ -1,7 +1,34 @@
-//! Run-time CPU dispatch for plain loops. The crate builds for baseline x86-64 (SSE2), so
-//! that its binary runs anywhere; the hottest image loops are also compiled for AVX2 and
-//! picked when the CPU has it. Only the instruction set changes: Rust never contracts
-//! a * b + c into an FMA, so both versions compute the same bits.
+//! Run-time CPU dispatch. The crate builds for baseline x86-64 (SSE2), so that its binary
+//! runs anywhere; hot kernels also exist for AVX2 and AVX-512F and are picked by what the
+//! CPU has ([`Simd::detect`]), and the hottest plain image loops are compiled for AVX2 too
+//! ([`avx2_dispatch!`]). In the latter only the instruction set changes: Rust never
+//! contracts a * b + c into an FMA, so both versions compute the same bits.
+
+/// The widest SIMD kernels this CPU runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Simd {
+    Portable,
+    /// AVX2 with FMA (every AVX2 CPU in practice; the dot-product kernels fuse).
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Simd {
+    pub(crate) fn detect() -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Simd::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Simd::Avx2;
+            }
+        }
+        Simd::Portable
+    }
+}
 
 /// Defines `fn name(args) -> ret` whose body is compiled twice, for baseline x86-64 and
 /// for AVX2, and runs the AVX2 one where the CPU supports it.

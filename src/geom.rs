@@ -74,6 +74,7 @@ pub fn pose_3x4_row_major(p: &Pose) -> [f64; 12] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
 
     #[test]
     fn ifloor_is_floor_then_a_saturating_cast() {
@@ -85,7 +86,6 @@ mod tests {
             assert_eq!(ifloor(x as f64), x.floor() as i64, "{x}");
         }
     }
-    use nalgebra::Vector3;
 
     /// Axis-angle in radians, as these cases were written.
     fn pose(axis: Vector3<f64>, angle: f64, t: Vector3<f64>) -> Pose {

@@ -12,6 +12,7 @@
 //! the CPU has it, with the scalar code's operations. On 128x128 RGB-D clouds this is
 //! several times faster than KD-tree radius queries (docs/BENCHMARKS.md), and exact.
 
+use crate::cpu::Simd;
 use crate::geom::ifloor;
 use rayon::prelude::*;
 
@@ -41,9 +42,8 @@ pub struct CellGrid {
     /// indices, in cell order then index order.
     xyz: [Vec<f32>; 3],
     ids: Vec<u32>,
-    /// AVX-512F and AVX2 detected at run time (the scan kernels).
-    avx512: bool,
-    avx2: bool,
+    /// The scan kernels this CPU runs (detected at run time).
+    kernel: Simd,
 }
 
 /// The nearest-only search's first, smaller scan radius, relative to r.
@@ -82,14 +82,8 @@ impl CellGrid {
             start: Vec::new(),
             xyz: Default::default(),
             ids: Vec::new(),
-            avx512: false,
-            avx2: false,
+            kernel: Simd::detect(),
         };
-        #[cfg(target_arch = "x86_64")]
-        {
-            g.avx512 = std::arch::is_x86_feature_detected!("avx512f");
-            g.avx2 = std::arch::is_x86_feature_detected!("avx2");
-        }
         let n_cells = dims[0] * dims[1] * dims[2];
         let cells: Vec<usize> = points.iter().map(|p| g.cell_of(p)).collect();
         let mut start = vec![0u32; n_cells + 1];
@@ -132,17 +126,14 @@ impl CellGrid {
             |_| r2 * (1.0 + MARGIN),
             |a, b| {
                 let run = self.run(a, b);
-                #[cfg(target_arch = "x86_64")]
-                if self.avx512 {
-                    // SAFETY: `avx512` was set from runtime detection of AVX-512F.
-                    return unsafe { run.within_avx512(q, r2, out) };
+                // SAFETY: `kernel` names only instruction sets detected at run time.
+                match self.kernel {
+                    #[cfg(target_arch = "x86_64")]
+                    Simd::Avx512 => unsafe { run.within_avx512(q, r2, out) },
+                    #[cfg(target_arch = "x86_64")]
+                    Simd::Avx2 => unsafe { run.within_avx2(q, r2, out) },
+                    Simd::Portable => run.within(q, r2, out),
                 }
-                #[cfg(target_arch = "x86_64")]
-                if self.avx2 {
-                    // SAFETY: `avx2` was set from runtime detection of AVX2.
-                    return unsafe { run.within_avx2(q, r2, out) };
-                }
-                run.within(q, r2, out)
             },
         );
     }
@@ -169,17 +160,15 @@ impl CellGrid {
         };
         let visit = |a, b| {
             let run = self.run(a, b);
-            #[cfg(target_arch = "x86_64")]
-            if self.avx512 {
-                // SAFETY: `avx512` was set from runtime detection of AVX-512F.
-                return best.set(best.get().min(unsafe { run.nearest_avx512(q, r2) }));
-            }
-            #[cfg(target_arch = "x86_64")]
-            if self.avx2 {
-                // SAFETY: `avx2` was set from runtime detection of AVX2.
-                return best.set(best.get().min(unsafe { run.nearest_avx2(q, r2) }));
-            }
-            best.set(best.get().min(run.nearest(q, r2)))
+            // SAFETY: `kernel` names only instruction sets detected at run time.
+            let found = match self.kernel {
+                #[cfg(target_arch = "x86_64")]
+                Simd::Avx512 => unsafe { run.nearest_avx512(q, r2) },
+                #[cfg(target_arch = "x86_64")]
+                Simd::Avx2 => unsafe { run.nearest_avx2(q, r2) },
+                Simd::Portable => run.nearest(q, r2),
+            };
+            best.set(best.get().min(found))
         };
         // The nearest support usually lies well inside r: first scan only the cells
         // within r·NEAR_FIRST of q. A support found nearer than that is the nearest of

@@ -472,10 +472,8 @@ fn write_unit(
                             Some(w) => w.finish(),
                             // Every frame failed: an empty table keeps the unit accounted for.
                             None => {
-                                let empty = shard::to_batch(&[])?;
-                                let mut w = StreamingWriter::create(&path, empty.schema(), row_group)?;
-                                w.write(&empty)?;
-                                w.finish()
+                                write_table(&path, &shard::to_batch(&[])?, row_group)?;
+                                file_hash(&path)
                             }
                         };
                     }
@@ -562,8 +560,9 @@ pub enum IndexState {
 
 /// Builds `shards/index.parquet` (and `shards/rejects.parquet`) from the markers of the
 /// planned files, each checked against its file's size: re-hashing every shard of the
-/// dataset at the end of every runner would read it all again (`verify` does that). Writes nothing while some
-/// planned file is unfinished; markers outside the plan (an earlier layout) are ignored.
+/// dataset at the end of every runner would read it all again (`verify` does that).
+/// Writes nothing while some planned file is unfinished; markers outside the plan (an
+/// earlier layout) are ignored.
 pub fn merge_index(work: &Path) -> Result<IndexState> {
     let dir = shards_dir(work);
     let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;

@@ -176,29 +176,9 @@ impl Columns {
 type TileFn = unsafe fn(&[f32], usize, &[f32], &[f32; MR], &[f32; NR], &mut [[f32; NR]; MR], &mut [u32; MR]) -> bool;
 
 /// Which dot-product micro-kernel the CPU can run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Kernel {
-    Portable,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
+type Kernel = crate::cpu::Simd;
 
 impl Kernel {
-    fn detect() -> Kernel {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Kernel::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                return Kernel::Avx2;
-            }
-        }
-        Kernel::Portable
-    }
-
     fn tile(self) -> TileFn {
         match self {
             Kernel::Portable => tile_portable,
