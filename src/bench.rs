@@ -16,7 +16,8 @@ pub enum Which {
     Corr,
     /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
     Features,
-    /// Heap of prepare's passes over a ScanNet-sized table (`--frames`, e.g. 2500000), metadata only.
+    /// Heap and peak RSS of a cold prepare (ingest, pairs, prepare) at ScanNet scale (`--frames`,
+    /// e.g. 2500000, tiny raw `.sens` frames).
     PrepareMemory,
     /// One training step, batch 2 pairs of 128x128 views (8 does not fit 24 GiB), forward and
     /// backward, with the heap per network stage.
@@ -214,76 +215,105 @@ fn bench_prepare(frames: usize) -> Result<String> {
     Ok(text)
 }
 
-/// Heap of prepare's streamed passes over a ScanNet-sized frame table and manifest
-/// (metadata only: `--shard 1/1000000` prepares one scene, whose files do not exist, so
-/// its frames become rejects). The tables are written first and freed before measuring.
-fn bench_prepare_memory(frames: usize) -> Result<String> {
-    use crate::ingest::{Dataset, FrameRecord, FrameSource};
-    const PER_SCENE: usize = 1700;
-    let dir = std::env::temp_dir().join(format!("mbf-bench-memory-{}", std::process::id()));
-    let work = dir.join("work");
-    let k = crate::geom::Intrinsics { fx: 577.6, fy: 578.7, cx: 318.9, cy: 242.7 };
-    {
-        let recs: Vec<FrameRecord> = (0..frames)
-            .map(|i| {
-                let scene = format!("scene{:04}_00", i / PER_SCENE);
-                let at = |kind: &str, ext: &str| {
-                    format!("/data/scannet/scans/{scene}/{kind}/{}.{ext}", i % PER_SCENE).into()
-                };
-                FrameRecord {
-                    dataset: Dataset::ScanNet,
-                    sequence: scene.clone(),
-                    frame_id: (i % PER_SCENE) as i64,
-                    source: FrameSource::Files {
-                        color: at("color", "jpg"),
-                        depth: at("depth", "png"),
-                        pose: at("pose", "txt"),
-                    },
-                    scene,
-                    color_k: k,
-                    depth_k: k,
-                    color_size: (1296, 968),
-                    depth_size: (640, 480),
-                    depth_scale: 1000.0,
-                    pose: crate::geom::Pose::identity(),
-                }
-            })
-            .collect();
-        ingest::table::write_frames(&work.join(ingest::FRAMES_FILE), &recs)?;
-        let rows: Vec<usize> = (0..frames).collect();
-        let pairs = crate::pairs::build_pairs(&recs, &rows, crate::pairs::Split::Train);
-        // Every frame used, as training pairs are; under `test`, whose limits need no
-        // calibration from (here missing) image files.
-        crate::pairs::table::write_manifest(&crate::pairs::manifest_path(&work, "test"), &pairs)?;
+/// Frames per scene in the memory bench (ScanNet's scans average about 1700).
+const MEMORY_PER_SCENE: usize = 1700;
+
+/// A raw `.sens` ScanNet dataset of `frames` tiny frames (32x24 depth), scene 0 in `test`
+/// and the others in `train`: ScanNet's metadata at full scale, for little disk and time.
+fn tiny_sens_dataset(root: &std::path::Path, frames: usize) -> Result<()> {
+    use crate::synth::{write, Rig};
+    let rig = Rig::for_layout(SynthLayout::Sens, (32, 24));
+    let (c, d) = (rig.color, rig.depth);
+    let rgb: Vec<u8> = (0..c.width * c.height * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let color = write::jpeg(root, &rgb, (c.width, c.height))?;
+    let mm: Vec<u16> = (0..d.width * d.height).map(|i| 1500 + (i % d.width) as u16 * 10).collect();
+    let depth = write::zlib_u16(root, &mm)?;
+    let mut splits = String::new();
+    for scene in 0..frames.div_ceil(MEMORY_PER_SCENE) {
+        let name = format!("scene{scene:04}_00");
+        splits.push_str(&format!("{}, {name}\n", if scene == 0 { "TEST" } else { "TRAIN" }));
+        let n = MEMORY_PER_SCENE.min(frames - scene * MEMORY_PER_SCENE);
+        let dir = root.join(&name);
+        std::fs::create_dir_all(&dir).map_err(|e| crate::error::Error::io(&dir, e))?;
+        let mut w = write::SensWriter::create(&dir.join(format!("{name}.sens")), &rig, n)?;
+        for i in 0..n {
+            let pose = nalgebra::Translation3::new(0.002 * i as f64, 0.0, 0.0).to_homogeneous();
+            w.record(&pose, i, &color, &depth)?;
+        }
+        w.finish()?;
     }
-    let opts = crate::prep::run::PrepareOptions {
-        splits: vec![crate::pairs::Split::Test],
-        shard: (0, 1_000_000),
-        ..Default::default()
-    };
-    let base = crate::alloc::live();
-    crate::alloc::reset_peak();
+    write::file(&root.join("splits.txt"), splits.as_bytes())
+}
+
+/// Heap and peak RSS of a cold `mbf-pipe prepare` at ScanNet scale (`frames`, e.g.
+/// 2500000, tiny frames in raw `.sens` files): ingest and pairs over every frame, then
+/// prepare as runner 1 of 1 000 000, which prepares scene 0's test pairs and streams the
+/// frame table and the manifests past the rest.
+fn bench_prepare_memory(frames: usize) -> Result<String> {
+    let dir = std::env::temp_dir().join(format!("mbf-bench-memory-{}", std::process::id()));
+    let (root, work) = (dir.join("data"), dir.join("work"));
     let t = Instant::now();
-    let s = crate::prep::run::run_on_manifests(&dir, &work, &opts, t)?;
-    let peak = crate::alloc::peak().saturating_sub(base);
+    tiny_sens_dataset(&root, frames)?;
+    let setup_s = t.elapsed().as_secs_f64();
+    crate::alloc::retain_freed_memory();
+    let base = crate::alloc::live();
+    let mut lines = Vec::new();
+    let mut phase = |name: &str, f: &mut dyn FnMut() -> Result<String>| -> Result<()> {
+        crate::alloc::reset_peak();
+        let t = Instant::now();
+        let what = f()?;
+        let peak = crate::alloc::peak().saturating_sub(base);
+        lines.push(format!(
+            "  {name:<8} heap peak {:6.1} MB ({:5.1} bytes per frame), {:6.1} s: {what}",
+            peak as f64 / 1e6,
+            peak as f64 / frames.max(1) as f64,
+            t.elapsed().as_secs_f64()
+        ));
+        Ok(())
+    };
+    phase("ingest", &mut || {
+        let s = ingest::run(&root, &work, &Default::default())?;
+        Ok(format!("{} frames, {} rejects", s.frames, s.rejects))
+    })?;
+    phase("pairs", &mut || {
+        let s = crate::pairs::run(&root, &work, &Default::default())?;
+        Ok(format!("{:?} pairs", s.counts))
+    })?;
+    phase("prepare", &mut || {
+        let opts = crate::prep::run::PrepareOptions {
+            splits: vec![crate::pairs::Split::Test],
+            shard: (0, 1_000_000),
+            ..Default::default()
+        };
+        let s = crate::prep::run::run_on_manifests(&root, &work, &opts, Instant::now())?;
+        Ok(format!("{} frames written, {} rejects", s.frames_written, s.rejects))
+    })?;
     std::fs::remove_dir_all(&dir).ok();
     Ok(format!(
-        "bench prepare-memory: {frames} frames in {} scenes, {} files planned: heap peak {:.0} MB above the \
-         setup ({:.0} bytes per frame), {:.1} s (one scene prepared, {} rejects)",
-        frames.div_ceil(PER_SCENE),
-        s.files_total,
-        peak as f64 / 1e6,
-        peak as f64 / frames.max(1) as f64,
-        t.elapsed().as_secs_f64(),
-        s.rejects
+        "bench prepare-memory: {frames} frames in {} raw .sens scenes (written in {setup_s:.0} s); peak RSS of the \
+         process {:.0} MB\n{}",
+        frames.div_ceil(MEMORY_PER_SCENE),
+        peak_rss_bytes() as f64 / 1e6,
+        lines.join("\n")
     ))
+}
+
+/// The process's peak resident set (VmHWM; 0 where /proc is absent).
+fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|t| {
+            let l = t.lines().find(|l| l.starts_with("VmHWM:"))?;
+            l.split_whitespace().nth(1)?.parse::<u64>().ok()
+        })
+        .map_or(0, |kb| kb * 1024)
 }
 
 fn bench_ingest(frames: usize) -> Result<String> {
     let dir = synth_scene(frames)?;
     let scenes = ingest::layout::discover(&dir, ingest::DatasetChoice::Auto)?;
     let t = Instant::now();
-    let (recs, rejects) = load::validate_all(&scenes);
+    let (recs, rejects) = load::validate(&scenes.iter().collect::<Vec<_>>(), &indicatif::ProgressBar::hidden());
     let validate_s = t.elapsed().as_secs_f64();
     let comp = crate::depth::CompletionConfig::default();
     let t = Instant::now();

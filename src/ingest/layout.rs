@@ -119,32 +119,29 @@ pub fn discover(root: &Path, choice: DatasetChoice) -> Result<Vec<SceneSource>> 
     Ok(out)
 }
 
-/// FNV-1a over every input file's path, size and mtime plus the options: a rerun on the
-/// same inputs reuses the earlier tables; any changed file invalidates them.
+/// FNV-1a over every input file's path, size and mtime plus the options, in sorted path
+/// order: a rerun on the same inputs reuses the earlier tables; any changed file
+/// invalidates them. Scenes come sorted and never nest, and each folder is walked in name
+/// order, so the walk visits files in sorted order without collecting them.
 pub fn fingerprint(scenes: &[SceneSource], opts: &IngestOptions) -> Result<String> {
     let mut h = crate::io::Fnv::default();
     h.bytes(env!("CARGO_PKG_VERSION").as_bytes());
     h.bytes(format!("{opts:?}").as_bytes());
-    let mut files = Vec::new();
     for s in scenes {
-        collect_files(&s.dir, &mut files)?;
-    }
-    files.sort();
-    for f in files {
-        let m = std::fs::metadata(&f).map_err(|e| Error::io(&f, e))?;
-        let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
-        h.bytes(format!("{}|{}|{:?}\n", f.display(), m.len(), mtime).as_bytes());
+        hash_files(&s.dir, &mut h)?;
     }
     Ok(h.hex())
 }
 
-fn collect_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+fn hash_files(dir: &Path, h: &mut crate::io::Fnv) -> Result<()> {
     for e in sorted_entries(dir)? {
         let p = e.path();
         if p.is_dir() {
-            collect_files(&p, out)?;
+            hash_files(&p, h)?;
         } else {
-            out.push(p);
+            let m = std::fs::metadata(&p).map_err(|e| Error::io(&p, e))?;
+            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            h.bytes(format!("{}|{}|{:?}\n", p.display(), m.len(), mtime).as_bytes());
         }
     }
     Ok(())

@@ -174,8 +174,10 @@ fn reject_odd_sizes(frames: Vec<FrameRecord>, rejects: &mut Vec<Reject>) -> Vec<
         .collect()
 }
 
-/// Validates every frame of every scene; never stops at a bad one.
-pub fn validate_all(scenes: &[SceneSource]) -> (Vec<FrameRecord>, Vec<Reject>) {
+/// Validates every frame of `scenes` (the folders of one scene name: file layouts first,
+/// then `.sens` files, each in path order); never stops at a bad one. The frames come
+/// sorted by (sequence, frame id).
+pub fn validate(scenes: &[&SceneSource], progress: &indicatif::ProgressBar) -> (Vec<FrameRecord>, Vec<Reject>) {
     let mut rejects = Vec::new();
     let mut cands = Vec::new();
     for s in scenes {
@@ -183,7 +185,7 @@ pub fn validate_all(scenes: &[SceneSource]) -> (Vec<FrameRecord>, Vec<Reject>) {
         cands.extend(c);
         rejects.extend(r);
     }
-    let progress = crate::progress::bar(cands.len() as u64, "ingest");
+    progress.inc_length(cands.len() as u64);
     let results: Vec<_> = cands
         .par_iter()
         .map(|c| {
@@ -201,12 +203,13 @@ pub fn validate_all(scenes: &[SceneSource]) -> (Vec<FrameRecord>, Vec<Reject>) {
     }
     for s in scenes {
         if let SceneLayout::Sens { file } = &s.layout {
-            let (f, r) = validate_sens(s, file, &progress);
+            let (f, r) = validate_sens(s, file, progress);
             frames.extend(f);
             rejects.extend(r);
         }
     }
-    progress.finish_and_clear();
-    let frames = reject_odd_sizes(frames, &mut rejects);
+    let mut frames = reject_odd_sizes(frames, &mut rejects);
+    // Stable: frames with equal keys keep the order above.
+    frames.sort_by(|a, b| (&a.scene, &a.sequence, a.frame_id).cmp(&(&b.scene, &b.sequence, b.frame_id)));
     (frames, rejects)
 }

@@ -135,16 +135,30 @@ pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSumma
             return Ok(IngestSummary { reused: true, ..prev });
         }
     }
-    let (mut frames, mut rejects) = load::validate_all(&scenes);
-    frames.sort_by(|a, b| (&a.scene, &a.sequence, a.frame_id).cmp(&(&b.scene, &b.sequence, b.frame_id)));
-    rejects.sort_by(|a, b| (&a.path, a.frame).cmp(&(&b.path, b.frame)));
-    table::write_frames(&work.join(FRAMES_FILE), &frames)?;
+    // Scene by scene, in scene-name order, so that memory holds one scene's records (plus
+    // the rejects) and the table comes out sorted by (scene, sequence, frame_id).
+    let mut by_name = std::collections::BTreeMap::<&str, Vec<&layout::SceneSource>>::new();
+    for s in &scenes {
+        by_name.entry(s.scene.as_str()).or_default().push(s);
+    }
+    let progress = crate::progress::bar(0, "ingest");
+    let mut writer = table::frames_writer(&work.join(FRAMES_FILE))?;
+    let (mut frames, mut rejects) = (0, Vec::new());
+    for group in by_name.values() {
+        let (f, r) = load::validate(group, &progress);
+        frames += f.len();
+        writer.extend(f)?;
+        rejects.extend(r);
+    }
+    progress.finish_and_clear();
+    writer.finish()?;
+    sort_rejects(&mut rejects);
     table::write_rejects(&work.join(REJECTS_FILE), &rejects)?;
     let summary = IngestSummary {
         data_root: root.to_owned(),
         fingerprint,
         scenes: scenes.len(),
-        frames: frames.len(),
+        frames,
         rejects: rejects.len(),
         seconds: t0.elapsed().as_secs_f64(),
         reused: false,
@@ -152,4 +166,10 @@ pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSumma
     // Written last: its presence with a matching fingerprint marks the tables complete.
     crate::io::write_json_atomic(&summary_path, &summary)?;
     Ok(summary)
+}
+
+/// Rejects in (path, frame) order; whole-row order breaks ties, so the table does not
+/// depend on the order in which they were found.
+pub fn sort_rejects(rejects: &mut [Reject]) {
+    rejects.sort_by(|a, b| (&a.path, a.frame, &a.stage, &a.reason).cmp(&(&b.path, b.frame, &b.stage, &b.reason)));
 }

@@ -3,7 +3,7 @@
 use super::{Dataset, FrameRecord, FrameSource, Reject};
 use crate::error::{Error, Result};
 use crate::geom::{Intrinsics, Pose};
-use crate::io::parquet::{read_table, write_table, TableBuilder};
+use crate::io::parquet::{read_table, write_table, RecordWriter, TableBuilder};
 use std::path::{Path, PathBuf};
 
 fn paths(f: &FrameRecord) -> (String, String, String, Option<i64>) {
@@ -18,10 +18,18 @@ fn paths(f: &FrameRecord) -> (String, String, String, Option<i64>) {
     }
 }
 
-pub fn write_frames(path: &Path, frames: &[FrameRecord]) -> Result<()> {
+/// Rows per row group of `frames.parquet`.
+const FRAMES_ROW_GROUP: usize = 65536;
+
+/// `frames.parquet` written a frame at a time (memory: one row group of records).
+pub fn frames_writer(path: &Path) -> Result<RecordWriter<FrameRecord>> {
+    RecordWriter::create(path, FRAMES_ROW_GROUP, frames_batch)
+}
+
+fn frames_batch(frames: &[FrameRecord]) -> Result<arrow::record_batch::RecordBatch> {
     let p: Vec<_> = frames.iter().map(paths).collect();
     let k = |f: fn(&FrameRecord) -> f64| frames.iter().map(f).collect::<Vec<_>>();
-    let batch = TableBuilder::new()
+    TableBuilder::new()
         .str("dataset", frames.iter().map(|f| f.dataset.as_str()))
         .str("scene", frames.iter().map(|f| f.scene.as_str()))
         .str("sequence", frames.iter().map(|f| f.sequence.as_str()))
@@ -44,8 +52,7 @@ pub fn write_frames(path: &Path, frames: &[FrameRecord]) -> Result<()> {
         .f64("depth_cy", k(|f| f.depth_k.cy))
         .f64("depth_scale", k(|f| f.depth_scale as f64))
         .list_f64("pose", frames.iter().map(|f| f.pose.transpose().as_slice().to_vec()))
-        .finish()?;
-    write_table(path, &batch, 65536)
+        .finish()
 }
 
 pub fn read_frames(path: &Path) -> Result<Vec<FrameRecord>> {

@@ -122,6 +122,47 @@ pub fn write_table(path: &Path, batch: &RecordBatch, row_group: usize) -> Result
     w.finish().map(|_| ())
 }
 
+/// A table written a record at a time: records are buffered and converted a row group at a
+/// time, so memory stays that of one group however many records there are. The file has
+/// the bytes [`write_table`] gives for the same records.
+pub struct RecordWriter<T> {
+    w: StreamingWriter,
+    buf: Vec<T>,
+    to_batch: fn(&[T]) -> Result<RecordBatch>,
+    row_group: usize,
+}
+
+impl<T> RecordWriter<T> {
+    /// `to_batch` converts records to rows; its schema is taken from an empty batch.
+    pub fn create(path: &Path, row_group: usize, to_batch: fn(&[T]) -> Result<RecordBatch>) -> Result<Self> {
+        let row_group = row_group.max(1);
+        let w = StreamingWriter::create(path, to_batch(&[])?.schema(), row_group)?;
+        Ok(RecordWriter { w, buf: Vec::new(), to_batch, row_group })
+    }
+
+    pub fn push(&mut self, record: T) -> Result<()> {
+        self.buf.push(record);
+        if self.buf.len() == self.row_group {
+            // One whole group per write, as `write_table` slices a batch: same bytes.
+            self.w.write(&(self.to_batch)(&self.buf)?)?;
+            self.buf.clear();
+        }
+        Ok(())
+    }
+
+    pub fn extend(&mut self, records: impl IntoIterator<Item = T>) -> Result<()> {
+        records.into_iter().try_for_each(|r| self.push(r))
+    }
+
+    /// Writes what is buffered, then closes and renames the file.
+    pub fn finish(mut self) -> Result<()> {
+        if !self.buf.is_empty() {
+            self.w.write(&(self.to_batch)(&self.buf)?)?;
+        }
+        self.w.finish().map(|_| ())
+    }
+}
+
 /// A Parquet file written batch by batch in row groups of at most `row_group` rows, also
 /// ended by `flush` (memory stays that of a group), under a temporary name until `finish`
 /// renames it into place.
@@ -276,6 +317,18 @@ pub fn read_table(path: &Path) -> Result<Table> {
     Ok(Table { path: path.to_owned(), batch })
 }
 
+/// Only the named columns of a Parquet file, as one table (the others are not decoded).
+pub fn read_columns(path: &Path, names: &[&str]) -> Result<Table> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| pq_err(path, e))?;
+    let mask = parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
+    let reader = b.with_projection(mask).with_batch_size(65536).build().map_err(|e| pq_err(path, e))?;
+    let schema = reader.schema();
+    let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| pq_err(path, e))?;
+    let batch = arrow::compute::concat_batches(&schema, &batches).map_err(|e| pq_err(path, e))?;
+    Ok(Table { path: path.to_owned(), batch })
+}
+
 pub struct Table {
     pub path: std::path::PathBuf,
     pub batch: RecordBatch,
@@ -354,5 +407,25 @@ mod tests {
         assert!(r.list::<Int32Type>("u").is_err());
         let err = r.i64("s").err().unwrap().to_string();
         assert!(err.contains("a.parquet") && err.contains("not int64"), "{err}");
+    }
+
+    #[test]
+    fn record_writer_gives_the_bytes_of_a_whole_table() {
+        let dir = tempfile::tempdir().unwrap();
+        let to_batch = |v: &[i64]| {
+            TableBuilder::new().i64("i", v.iter().copied()).list_f64("l", v.iter().map(|&x| [x as f64])).finish()
+        };
+        let rows: Vec<i64> = (0..10).map(|i| i * 7 - 20).collect();
+        for n in [0, 2, 3, 10] {
+            let (a, b) = (dir.path().join(format!("a{n}.parquet")), dir.path().join(format!("b{n}.parquet")));
+            write_table(&a, &to_batch(&rows[..n]).unwrap(), 3).unwrap();
+            let mut w = RecordWriter::create(&b, 3, to_batch).unwrap();
+            w.extend(rows[..n].iter().copied()).unwrap();
+            w.finish().unwrap();
+            assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "{n} rows");
+            let f = std::fs::File::open(&b).unwrap();
+            let meta = ParquetRecordBatchReaderBuilder::try_new(f).unwrap().metadata().clone();
+            assert_eq!(meta.num_row_groups(), n.div_ceil(3), "{n} rows");
+        }
     }
 }

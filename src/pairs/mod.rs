@@ -48,43 +48,47 @@ pub fn pair_positions(n: usize, split: Split) -> Vec<(usize, usize)> {
     }
 }
 
-/// Builds one split's pairs from frames sorted by (scene, sequence, frame id).
-pub fn build_pairs(frames: &[FrameRecord], rows: &[usize], split: Split) -> Vec<PairRecord> {
-    let mut by_seq: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-    for &r in rows {
-        by_seq.entry(frames[r].sequence.as_str()).or_default().push(r);
+/// One split's pairs, built a sequence at a time in manifest order: pair ids, and the
+/// thinning of ScanNet's valid pairs, run across the whole split.
+pub struct PairBuilder {
+    split: Split,
+    next_id: u64,
+    scannet_seen: usize,
+}
+
+impl PairBuilder {
+    pub fn new(split: Split) -> Self {
+        PairBuilder { split, next_id: 0, scannet_seen: 0 }
     }
-    let mut out = Vec::new();
-    for seq_rows in by_seq.values_mut() {
-        seq_rows.sort_by_key(|&r| frames[r].frame_id);
-        for (a, b) in pair_positions(seq_rows.len(), split) {
-            let (f0, f1) = (&frames[seq_rows[a]], &frames[seq_rows[b]]);
+
+    /// The pairs of one sequence: its valid frames of this split sorted by id, and their
+    /// rows in `frames.parquet`.
+    pub fn sequence(&mut self, frames: &[FrameRecord], rows: &[usize]) -> Vec<PairRecord> {
+        let mut out = Vec::new();
+        for (a, b) in pair_positions(frames.len(), self.split) {
+            let (f0, f1) = (&frames[a], &frames[b]);
+            if self.split == Split::Valid && f0.dataset == Dataset::ScanNet {
+                // Only ScanNet's valid pairs are thinned; a mixed root keeps every 3DMatch pair.
+                self.scannet_seen += 1;
+                if (self.scannet_seen - 1) % SCANNET_VALID_KEEP_EVERY != 0 {
+                    continue;
+                }
+            }
             out.push(PairRecord {
-                pair_id: 0,
+                pair_id: self.next_id,
                 dataset: f0.dataset,
                 scene: f0.scene.clone(),
                 sequence: f0.sequence.clone(),
                 frame0: f0.frame_id,
                 frame1: f1.frame_id,
-                row0: Some(seq_rows[a]),
-                row1: Some(seq_rows[b]),
+                row0: Some(rows[a]),
+                row1: Some(rows[b]),
                 gt: relative_pose(&f0.pose, &f1.pose),
             });
+            self.next_id += 1;
         }
+        out
     }
-    if split == Split::Valid {
-        // Only ScanNet's valid pairs are thinned; a mixed root keeps every 3DMatch pair.
-        let mut n = 0;
-        out.retain(|p| {
-            let keep = p.dataset != Dataset::ScanNet || n % SCANNET_VALID_KEEP_EVERY == 0;
-            n += (p.dataset == Dataset::ScanNet) as usize;
-            keep
-        });
-    }
-    for (i, p) in out.iter_mut().enumerate() {
-        p.pair_id = i as u64;
-    }
-    out
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
@@ -120,31 +124,49 @@ fn pairs_inputs(root: &Path, opts: &PairsOptions, ingest_fingerprint: &str) -> S
 
 /// Which split each scene belongs to: the user's file, then `<root>/splits.txt`, then
 /// ScanNet's `<split>/scans/` folders, then the dataset's published lists.
-fn resolve_split(
-    root: &Path,
-    frames: &[FrameRecord],
-    opts: &PairsOptions,
-) -> Result<(String, Box<dyn Fn(&FrameRecord) -> Option<Split>>)> {
-    let tagged = match &opts.split_file {
-        Some(f) => Some(splits::read_tagged(f)?),
-        None if root.join("splits.txt").is_file() => Some(splits::read_tagged(&root.join("splits.txt"))?),
-        None => None,
-    };
-    if let Some(m) = tagged {
-        return Ok((m.source.clone(), Box::new(move |f| m.get(&f.scene))));
+enum SplitRule {
+    Tagged(SplitMap),
+    Defaults { three_dmatch: SplitMap, scannet: SplitMap },
+}
+
+impl SplitRule {
+    fn resolve(root: &Path, opts: &PairsOptions) -> Result<Self> {
+        let splits = root.join("splits.txt");
+        Ok(match &opts.split_file {
+            Some(f) => SplitRule::Tagged(splits::read_tagged(f)?),
+            None if splits.is_file() => SplitRule::Tagged(splits::read_tagged(&splits)?),
+            None => SplitRule::Defaults {
+                three_dmatch: splits::three_dmatch_default(),
+                scannet: splits::scannet_default(opts.scannet_splits),
+            },
+        })
     }
-    let from_folder = frames.iter().any(|f| splits::folder_split(&frame_dir(f)).is_some());
-    let tdm = splits::three_dmatch_default();
-    let sn = splits::scannet_default(opts.scannet_splits);
-    let source =
-        format!("{}; {}{}", tdm.source, sn.source, if from_folder { "; ScanNet <split>/scans folders" } else { "" });
-    Ok((
-        source,
-        Box::new(move |f| match f.dataset {
-            Dataset::ThreeDMatch => tdm.get(&f.scene),
-            Dataset::ScanNet => splits::folder_split(&frame_dir(f)).or_else(|| sn.get(&f.scene)),
-        }),
-    ))
+
+    /// The split of a frame, and whether a `<split>/scans/` folder said so.
+    fn split_of(&self, f: &FrameRecord) -> (Option<Split>, bool) {
+        match self {
+            SplitRule::Tagged(m) => (m.get(&f.scene), false),
+            SplitRule::Defaults { three_dmatch, .. } if f.dataset == Dataset::ThreeDMatch => {
+                (three_dmatch.get(&f.scene), false)
+            }
+            SplitRule::Defaults { scannet, .. } => match splits::folder_split(&frame_dir(f)) {
+                Some(s) => (Some(s), true),
+                None => (scannet.get(&f.scene), false),
+            },
+        }
+    }
+
+    fn source(&self, from_folder: bool) -> String {
+        match self {
+            SplitRule::Tagged(m) => m.source.clone(),
+            SplitRule::Defaults { three_dmatch, scannet } => format!(
+                "{}; {}{}",
+                three_dmatch.source,
+                scannet.source,
+                if from_folder { "; ScanNet <split>/scans folders" } else { "" }
+            ),
+        }
+    }
 }
 
 fn frame_dir(f: &FrameRecord) -> PathBuf {
@@ -171,22 +193,89 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
             return Ok(prev);
         }
     }
-    let frames = ingest::table::read_frames(&work.join(ingest::FRAMES_FILE))?;
+    let summary = build_manifests(root, work, opts, inputs)?;
+    crate::io::write_json_atomic(&summary_path, &summary)?;
+    Ok(summary)
+}
+
+/// One streamed pass over `frames.parquet` (sorted by scene, sequence and frame id, as
+/// ingest writes it) that writes every split's manifest a sequence at a time and finds the
+/// frames of the pair lists: memory holds one sequence's frames and a row group per split,
+/// whatever the dataset's size.
+pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: String) -> Result<PairsSummary> {
+    let frames_path = work.join(ingest::FRAMES_FILE);
     let mut rejects: Vec<Reject> = ingest::table::read_rejects(&work.join(ingest::REJECTS_FILE))?
         .into_iter()
         .filter(|r| r.stage == "ingest")
         .collect();
-    let (split_source, split_of) = resolve_split(root, &frames, opts)?;
-    let mut rows: BTreeMap<Split, Vec<usize>> = BTreeMap::new();
-    let mut unassigned = BTreeMap::<&str, PathBuf>::new();
-    for (i, f) in frames.iter().enumerate() {
-        match split_of(f) {
-            Some(s) => rows.entry(s).or_default().push(i),
-            None => {
-                unassigned.entry(f.scene.as_str()).or_insert_with(|| frame_dir(f));
+    let rule = SplitRule::resolve(root, opts)?;
+    let mut lists = Vec::new();
+    for list in &opts.pair_lists {
+        let name = list.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "pairs".into());
+        if Split::ALL.iter().any(|s| s.as_str() == name) {
+            return Err(Error::format(
+                list,
+                format!("a pair list named `{name}` would replace the {name} split's manifest; rename it"),
+            ));
+        }
+        lists.push((name, superglue::parse(list, &crate::io::text::read_text(list)?)?));
+    }
+    let mut listed = superglue::FrameLookup::new(lists.iter().flat_map(|(_, l)| l));
+    let mut outputs = Vec::new();
+    for split in Split::ALL {
+        let w = table::manifest_writer(&manifest_path(work, split.as_str()))?;
+        outputs.push((PairBuilder::new(split), w, 0usize));
+    }
+    let mut unassigned = BTreeMap::<String, PathBuf>::new();
+    let mut from_folder = false;
+    // The sequence being read, split by split in `Split::ALL` order, as `outputs` (a scene's
+    // `<split>/scans` folders could name two splits).
+    let mut seq: [(Vec<FrameRecord>, Vec<usize>); 3] = Default::default();
+    let mut last: Option<(String, String, i64)> = None;
+    let mut finish_sequence = |seq: &mut [(Vec<FrameRecord>, Vec<usize>); 3]| -> Result<()> {
+        for ((frames, rows), (builder, w, n)) in seq.iter_mut().zip(outputs.iter_mut()) {
+            let pairs = builder.sequence(frames, rows);
+            *n += pairs.len();
+            w.extend(pairs)?;
+            frames.clear();
+            rows.clear();
+        }
+        Ok(())
+    };
+    let mut row = 0;
+    for batch in ingest::table::stream_frames(&frames_path)? {
+        for f in batch? {
+            if let Some((scene, sequence, id)) = &last {
+                if (scene, sequence, *id) > (&f.scene, &f.sequence, f.frame_id) {
+                    return Err(Error::format(
+                        &frames_path,
+                        format!("row {row}: not sorted by (scene, sequence, frame_id), as ingest writes it"),
+                    ));
+                }
+                if (scene, sequence) != (&f.scene, &f.sequence) {
+                    finish_sequence(&mut seq)?;
+                }
             }
+            last = Some((f.scene.clone(), f.sequence.clone(), f.frame_id));
+            listed.offer(&f, row);
+            match rule.split_of(&f) {
+                (Some(split), folder) => {
+                    from_folder |= folder;
+                    let (frames, rows) = &mut seq[split as usize];
+                    frames.push(f);
+                    rows.push(row);
+                }
+                (None, _) => {
+                    if !unassigned.contains_key(&f.scene) {
+                        unassigned.insert(f.scene.clone(), frame_dir(&f));
+                    }
+                }
+            }
+            row += 1;
         }
     }
+    finish_sequence(&mut seq)?;
+    let split_source = rule.source(from_folder);
     for (scene, path) in unassigned {
         rejects.push(Reject::new(
             "pairs",
@@ -196,28 +285,18 @@ pub fn run(root: &Path, work: &Path, opts: &PairsOptions) -> Result<PairsSummary
         ));
     }
     let mut counts = BTreeMap::new();
-    for split in Split::ALL {
-        let pairs = build_pairs(&frames, rows.get(&split).map(Vec::as_slice).unwrap_or(&[]), split);
-        table::write_manifest(&manifest_path(work, split.as_str()), &pairs)?;
-        counts.insert(split.as_str().to_owned(), pairs.len());
+    for (split, (_, w, n)) in Split::ALL.into_iter().zip(outputs) {
+        w.finish()?;
+        counts.insert(split.as_str().to_owned(), n);
     }
-    for list in &opts.pair_lists {
-        let name = list.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "pairs".into());
-        if Split::ALL.iter().any(|s| s.as_str() == name) {
-            return Err(Error::format(
-                list,
-                format!("a pair list named `{name}` would replace the {name} split's manifest; rename it"),
-            ));
-        }
-        let (pairs, rej) = superglue::import(list, &frames)?;
+    for ((name, pairs_listed), list) in lists.into_iter().zip(&opts.pair_lists) {
+        let (pairs, rej) = superglue::import(list, pairs_listed, &listed);
         rejects.extend(rej);
         table::write_manifest(&manifest_path(work, &name), &pairs)?;
         counts.insert(name, pairs.len());
     }
     ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &rejects)?;
-    let summary = PairsSummary { split_source, counts, rejects: rejects.len(), inputs };
-    crate::io::write_json_atomic(&summary_path, &summary)?;
-    Ok(summary)
+    Ok(PairsSummary { split_source, counts, rejects: rejects.len(), inputs })
 }
 
 fn existing_manifest(work: &Path, name: &str) -> Result<PathBuf> {
@@ -286,12 +365,30 @@ mod tests {
         // ScanNet "b": 19 pairs -> every 10th: 2 kept (its 1st and 11th).
         let mut f = frames(Dataset::ThreeDMatch, "a", 401);
         f.extend(frames(Dataset::ScanNet, "b", 401));
-        let rows: Vec<usize> = (0..f.len()).collect();
-        let p = build_pairs(&f, &rows, Split::Valid);
+        let mut b = PairBuilder::new(Split::Valid);
+        let mut p = b.sequence(&f[..401], &(0..401).collect::<Vec<_>>());
+        p.extend(b.sequence(&f[401..], &(401..802).collect::<Vec<_>>()));
         let count = |d| p.iter().filter(|x| x.dataset == d).count();
         assert_eq!((count(Dataset::ThreeDMatch), count(Dataset::ScanNet)), (19, 2));
         let b: Vec<i64> = p.iter().filter(|x| x.dataset == Dataset::ScanNet).map(|x| x.frame1).collect();
         assert_eq!(b, vec![0, 200]);
+        assert_eq!((p[19].frame0, p[19].row0, p[19].row1), (20, Some(421), Some(401)), "rows count from 401");
         assert_eq!(p.iter().map(|x| x.pair_id).collect::<Vec<_>>(), (0..21).collect::<Vec<u64>>());
+    }
+
+    #[test]
+    fn a_frame_table_out_of_order_is_an_error_naming_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let work = tmp.path();
+        let mut f = frames(Dataset::ThreeDMatch, "a", 50);
+        f.swap(10, 30);
+        let mut w = ingest::table::frames_writer(&work.join(ingest::FRAMES_FILE)).unwrap();
+        w.extend(f).unwrap();
+        w.finish().unwrap();
+        ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &[]).unwrap();
+        std::fs::write(work.join("s.txt"), "TRAIN, a\n").unwrap();
+        let opts = PairsOptions { split_file: Some(work.join("s.txt")), ..Default::default() };
+        let e = build_manifests(work, work, &opts, String::new()).unwrap_err().to_string();
+        assert!(e.contains("frames.parquet") && e.contains("row 11") && e.contains("not sorted"), "{e}");
     }
 }

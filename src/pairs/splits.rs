@@ -116,8 +116,8 @@ pub fn scannet_default(which: ScanNetSplits) -> SplitMap {
 
 /// The split named by a `<split>/scans/<scene>` folder (the reference's ScanNet tree).
 pub fn folder_split(path: &Path) -> Option<Split> {
-    let comps: Vec<_> = path.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
-    comps.windows(2).find(|w| w[1] == "scans").and_then(|w| Split::from_tag(&w[0]))
+    let comps: Vec<&std::ffi::OsStr> = path.components().map(|c| c.as_os_str()).collect();
+    comps.windows(2).find(|w| w[1] == "scans").and_then(|w| Split::from_tag(&w[0].to_string_lossy()))
 }
 
 #[cfg(test)]

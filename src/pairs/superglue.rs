@@ -4,7 +4,7 @@
 
 use super::PairRecord;
 use crate::error::{Error, Result};
-use crate::ingest::{FrameRecord, Reject};
+use crate::ingest::{Dataset, FrameRecord, Reject};
 use crate::io::text::pose_from_row_major;
 use std::collections::HashMap;
 use std::path::Path;
@@ -53,26 +53,59 @@ pub fn parse(path: &Path, text: &str) -> Result<Vec<ListedPair>> {
         .collect()
 }
 
+/// Where a listed frame was found in `frames.parquet`.
+#[derive(Clone, Debug)]
+struct Found {
+    row: usize,
+    dataset: Dataset,
+    sequence: String,
+}
+
+/// The frames that pair lists name, filled in from a pass over `frames.parquet`; only
+/// those are kept, so memory does not grow with the dataset.
+pub struct FrameLookup {
+    /// scene -> frame id -> where it was found.
+    wanted: HashMap<String, HashMap<i64, Option<Found>>>,
+}
+
+impl FrameLookup {
+    pub fn new<'a>(listed: impl IntoIterator<Item = &'a ListedPair>) -> Self {
+        let mut wanted = HashMap::<String, HashMap<i64, Option<Found>>>::new();
+        for p in listed {
+            wanted.entry(p.scene0.clone()).or_default().insert(p.frame0, None);
+            wanted.entry(p.scene1.clone()).or_default().insert(p.frame1, None);
+        }
+        FrameLookup { wanted }
+    }
+
+    /// Records `f`, at `row` of `frames.parquet`, if a list names it (a later row with the
+    /// same scene and frame id replaces an earlier one).
+    pub fn offer(&mut self, f: &FrameRecord, row: usize) {
+        if let Some(slot) = self.wanted.get_mut(f.scene.as_str()).and_then(|s| s.get_mut(&f.frame_id)) {
+            *slot = Some(Found { row, dataset: f.dataset, sequence: f.sequence.clone() });
+        }
+    }
+
+    fn get(&self, scene: &str, frame: i64) -> Option<&Found> {
+        self.wanted.get(scene).and_then(|s| s.get(&frame)).and_then(Option::as_ref)
+    }
+}
+
 /// Keeps the listed pairs whose two frames were ingested; the others become rejects.
-pub fn import(list: &Path, frames: &[FrameRecord]) -> Result<(Vec<PairRecord>, Vec<Reject>)> {
-    let listed = parse(list, &crate::io::text::read_text(list)?)?;
-    let index: HashMap<(&str, i64), usize> =
-        frames.iter().enumerate().map(|(i, f)| ((f.scene.as_str(), f.frame_id), i)).collect();
+pub fn import(list: &Path, listed: Vec<ListedPair>, frames: &FrameLookup) -> (Vec<PairRecord>, Vec<Reject>) {
     let mut pairs = Vec::new();
     let mut rejects = Vec::new();
     for (n, p) in listed.into_iter().enumerate() {
-        let r0 = index.get(&(p.scene0.as_str(), p.frame0));
-        let r1 = index.get(&(p.scene1.as_str(), p.frame1));
-        match (r0, r1) {
-            (Some(&r0), Some(&r1)) => pairs.push(PairRecord {
+        match (frames.get(&p.scene0, p.frame0), frames.get(&p.scene1, p.frame1)) {
+            (Some(f0), Some(f1)) => pairs.push(PairRecord {
                 pair_id: pairs.len() as u64,
-                dataset: frames[r0].dataset,
+                dataset: f0.dataset,
                 scene: p.scene0.clone(),
-                sequence: frames[r0].sequence.clone(),
+                sequence: f0.sequence.clone(),
                 frame0: p.frame0,
                 frame1: p.frame1,
-                row0: Some(r0),
-                row1: Some(r1),
+                row0: Some(f0.row),
+                row1: Some(f1.row),
                 gt: p.gt,
             }),
             _ => rejects.push(Reject::new(
@@ -83,7 +116,7 @@ pub fn import(list: &Path, frames: &[FrameRecord]) -> Result<(Vec<PairRecord>, V
             )),
         }
     }
-    Ok((pairs, rejects))
+    (pairs, rejects)
 }
 
 #[cfg(test)]

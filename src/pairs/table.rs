@@ -4,11 +4,22 @@ use super::PairRecord;
 use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
 use crate::ingest::Dataset;
-use crate::io::parquet::{write_table, TableBuilder};
+use crate::io::parquet::{RecordWriter, TableBuilder};
 use std::path::Path;
 
+/// A manifest written a pair at a time (memory: one row group of pairs).
+pub fn manifest_writer(path: &Path) -> Result<RecordWriter<PairRecord>> {
+    RecordWriter::create(path, 65536, manifest_batch)
+}
+
 pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
-    let batch = TableBuilder::new()
+    let mut w = manifest_writer(path)?;
+    w.extend(pairs.iter().cloned())?;
+    w.finish()
+}
+
+fn manifest_batch(pairs: &[PairRecord]) -> Result<arrow::record_batch::RecordBatch> {
+    TableBuilder::new()
         .i64("pair_id", pairs.iter().map(|p| p.pair_id as i64))
         .str("dataset", pairs.iter().map(|p| p.dataset.as_str()))
         .str("scene", pairs.iter().map(|p| p.scene.as_str()))
@@ -18,8 +29,7 @@ pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
         .opt_i64("frame0_row", pairs.iter().map(|p| p.row0.map(|r| r as i64)))
         .opt_i64("frame1_row", pairs.iter().map(|p| p.row1.map(|r| r as i64)))
         .list_f64("gt_rt", pairs.iter().map(|p| pose_3x4_row_major(&p.gt)))
-        .finish()?;
-    write_table(path, &batch, 65536)
+        .finish()
 }
 
 pub fn read_manifest(path: &Path) -> Result<Vec<PairRecord>> {

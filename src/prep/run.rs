@@ -11,7 +11,7 @@ use super::frame::{calibrate_limits, conv_counts, prepare_frame, IntrinsicsSourc
 use super::shard;
 use crate::error::{Error, Result};
 use crate::ingest::{self, load, Dataset, FrameRecord, Reject};
-use crate::io::parquet::{read_table, write_table, StreamingWriter, TableBuilder};
+use crate::io::parquet::{read_batches, read_columns, write_table, RecordWriter, StreamingWriter, TableBuilder};
 use crate::pairs::{self, PairsOptions, Split};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
@@ -566,65 +566,110 @@ pub enum IndexState {
 pub fn merge_index(work: &Path) -> Result<IndexState> {
     let dir = shards_dir(work);
     let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;
-    let mut markers = Vec::new();
+    // One marker at a time, straight into the index's row groups: memory does not grow
+    // with the dataset. A missing marker abandons the index (its temporary is removed).
+    let mut index = Some(RecordWriter::create(&dir.join(INDEX_FILE), 1 << 20, index_batch)?);
     let mut missing = Vec::new();
+    let mut rejects = Vec::new();
+    let mut rows = 0;
     for f in &plan {
-        match valid_marker(&dir, f, None, None, false) {
-            Some(m) => markers.push(m),
-            None => missing.push(f.clone()),
+        let Some(m) = valid_marker(&dir, f, None, None, false) else {
+            missing.push(f.clone());
+            index = None;
+            continue;
+        };
+        if let Some(w) = index.as_mut() {
+            rows += m.frames.len();
+            let file = std::sync::Arc::new(m.file);
+            for (row, (scene, sequence, frame_id)) in m.frames.into_iter().enumerate() {
+                w.push(IndexRow { split: m.split, scene, sequence, frame_id, file: file.clone(), row })?;
+            }
+            rejects.extend(
+                m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())),
+            );
         }
     }
-    if let Some(first) = missing.first() {
-        return Ok(IndexState::Waiting { missing: missing.len(), planned: plan.len(), first: first.clone() });
+    match index {
+        None => Ok(IndexState::Waiting { missing: missing.len(), planned: plan.len(), first: missing.swap_remove(0) }),
+        Some(w) => {
+            w.finish()?;
+            ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
+            Ok(IndexState::Complete(rows))
+        }
     }
-    let rows: Vec<(&Marker, usize, &(String, String, i64))> =
-        markers.iter().flat_map(|m| m.frames.iter().enumerate().map(move |(i, f)| (m, i, f))).collect();
-    let batch = TableBuilder::new()
-        .str("split", rows.iter().map(|r| r.0.split.as_str()))
-        .str("scene", rows.iter().map(|r| r.2 .0.as_str()))
-        .str("sequence", rows.iter().map(|r| r.2 .1.as_str()))
-        .i64("frame_id", rows.iter().map(|r| r.2 .2))
-        .str("file", rows.iter().map(|r| r.0.file.as_str()))
-        .i64("row", rows.iter().map(|r| r.1 as i64))
-        .finish()?;
-    write_table(&dir.join(INDEX_FILE), &batch, 1 << 20)?;
-    let rejects: Vec<Reject> = markers
-        .iter()
-        .flat_map(|m| m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())))
-        .collect();
-    ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
-    Ok(IndexState::Complete(rows.len()))
 }
 
-/// Checks every shard file against its marker and every index row against its file.
+/// A row of `index.parquet`.
+struct IndexRow {
+    split: Split,
+    scene: String,
+    sequence: String,
+    frame_id: i64,
+    file: std::sync::Arc<String>,
+    row: usize,
+}
+
+fn index_batch(rows: &[IndexRow]) -> Result<arrow::record_batch::RecordBatch> {
+    TableBuilder::new()
+        .str("split", rows.iter().map(|r| r.split.as_str()))
+        .str("scene", rows.iter().map(|r| r.scene.as_str()))
+        .str("sequence", rows.iter().map(|r| r.sequence.as_str()))
+        .i64("frame_id", rows.iter().map(|r| r.frame_id))
+        .str("file", rows.iter().map(|r| r.file.as_str()))
+        .i64("row", rows.iter().map(|r| r.row as i64))
+        .finish()
+}
+
+/// Checks every shard file against its marker and every index row against its file. The
+/// index is streamed, a file's run of rows at a time, and of each shard only the two key
+/// columns are read.
 pub fn verify(work: &Path) -> Result<String> {
     let dir = shards_dir(work);
-    let index = read_table(&dir.join(INDEX_FILE))?;
-    let (files, rows, scenes, ids) =
-        (index.str("file")?, index.i64("row")?, index.str("sequence")?, index.i64("frame_id")?);
-    let mut by_file: BTreeMap<&str, Vec<(usize, &str, i64)>> = BTreeMap::new();
-    for i in 0..index.num_rows() {
-        by_file.entry(files.value(i)).or_default().push((rows.value(i) as usize, scenes.value(i), ids.value(i)));
-    }
+    let mut files = BTreeSet::new();
     let mut problems = Vec::new();
-    for (file, entries) in &by_file {
-        if valid_marker(&dir, file, None, None, true).is_none() {
-            problems.push(format!("{}: no marker, or size or hash differs from it", dir.join(file).display()));
-            continue;
-        }
-        let t = read_table(&dir.join(file))?;
-        let (sc, id) = (t.str("sequence")?, t.i64("frame_id")?);
-        for &(row, scene, fid) in entries {
-            if row >= t.num_rows() || sc.value(row) != scene || id.value(row) != fid {
-                problems.push(format!("{}: row {row} is not {scene}/{fid}", dir.join(file).display()));
+    let mut frames = 0;
+    let mut run: Option<(String, Vec<(usize, String, i64)>)> = None;
+    for t in read_batches(&dir.join(INDEX_FILE), 65536)? {
+        let t = t?;
+        let (file, rows, seqs, ids) = (t.str("file")?, t.i64("row")?, t.str("sequence")?, t.i64("frame_id")?);
+        for i in 0..t.num_rows() {
+            if run.as_ref().is_none_or(|(f, _)| f != file.value(i)) {
+                if let Some((f, entries)) = run.take() {
+                    verify_file(&dir, &f, &entries, &mut problems)?;
+                }
+                files.insert(file.value(i).to_owned());
+                run = Some((file.value(i).to_owned(), Vec::new()));
             }
+            let entry = (rows.value(i) as usize, seqs.value(i).to_owned(), ids.value(i));
+            run.as_mut().expect("set above").1.push(entry);
+            frames += 1;
         }
+    }
+    if let Some((f, entries)) = run {
+        verify_file(&dir, &f, &entries, &mut problems)?;
     }
     if problems.is_empty() {
-        Ok(format!("verify: {} files, {} frames: all consistent", by_file.len(), index.num_rows()))
+        Ok(format!("verify: {} files, {frames} frames: all consistent", files.len()))
     } else {
         Err(Error::format(&dir, format!("{} problems:\n  {}", problems.len(), problems.join("\n  "))))
     }
+}
+
+/// One shard against its marker and the index rows (row, sequence, frame id) naming it.
+fn verify_file(dir: &Path, file: &str, entries: &[(usize, String, i64)], problems: &mut Vec<String>) -> Result<()> {
+    let path = dir.join(file);
+    if valid_marker(dir, file, None, None, true).is_none() {
+        problems.push(format!("{}: no marker, or size or hash differs from it", path.display()));
+        return Ok(());
+    }
+    let t = read_columns(&path, &["sequence", "frame_id"])?;
+    let (sc, id) = (t.str("sequence")?, t.i64("frame_id")?);
+    for (row, seq, fid) in entries {
+        if *row >= t.num_rows() || sc.value(*row) != seq || id.value(*row) != *fid {
+            problems.push(format!("{}: row {row} is not {seq}/{fid}", path.display()));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

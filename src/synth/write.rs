@@ -163,54 +163,78 @@ fn push_matrix_f32(buf: &mut Vec<u8>, m: &Matrix4<f64>) {
     }
 }
 
-/// `<dir>/<name>.sens`: the raw ScanNet stream (version 4, JPEG colour, zlib depth).
+/// A raw ScanNet stream (version 4, JPEG colour, zlib depth, millimetres) written a
+/// record at a time.
+pub struct SensWriter {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl SensWriter {
+    /// Creates `path` with the header for `frames` records from `rig`.
+    pub fn create(path: &Path, rig: &Rig, frames: usize) -> Result<Self> {
+        let Rig { depth: dcam, color: ccam } = *rig;
+        let mut head = Vec::new();
+        head.extend_from_slice(&4u32.to_le_bytes());
+        let sensor = b"mbf-pipe synthetic";
+        head.extend_from_slice(&(sensor.len() as u64).to_le_bytes());
+        head.extend_from_slice(sensor);
+        for m in [k4(&ccam.k), Matrix4::identity(), k4(&dcam.k), Matrix4::identity()] {
+            push_matrix_f32(&mut head, &m);
+        }
+        head.extend_from_slice(&2i32.to_le_bytes()); // colour: JPEG
+        head.extend_from_slice(&1i32.to_le_bytes()); // depth: zlib u16
+        for v in [ccam.width, ccam.height, dcam.width, dcam.height] {
+            head.extend_from_slice(&(v as u32).to_le_bytes());
+        }
+        head.extend_from_slice(&1000f32.to_le_bytes()); // depth shift: millimetres
+        head.extend_from_slice(&(frames as u64).to_le_bytes());
+        let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+        let mut out = std::io::BufWriter::new(f);
+        out.write_all(&head).map_err(|e| Error::io(path, e))?;
+        Ok(SensWriter { path: path.to_owned(), out })
+    }
+
+    /// One frame record: its camera-to-world pose, frame number (for the timestamps) and
+    /// the encoded colour (JPEG) and depth ([`zlib_u16`]).
+    pub fn record(&mut self, pose: &Pose, index: usize, color: &[u8], depth: &[u8]) -> Result<()> {
+        let mut rec = Vec::with_capacity(64 + 32);
+        push_matrix_f32(&mut rec, pose);
+        let stamp = index as u64 * FRAME_MICROS;
+        for v in [stamp, stamp, color.len() as u64, depth.len() as u64] {
+            rec.extend_from_slice(&v.to_le_bytes());
+        }
+        for part in [&rec[..], color, depth] {
+            self.out.write_all(part).map_err(|e| Error::io(&self.path, e))?;
+        }
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> Result<()> {
+        self.out.flush().map_err(|e| Error::io(&self.path, e))
+    }
+}
+
+/// `<dir>/<name>.sens`: the scene's frames as a raw ScanNet stream.
 pub fn sens(job: &SceneJob, dir: &Path, name: &str) -> Result<()> {
     mkdir(dir)?;
     let path = dir.join(format!("{name}.sens"));
-    let Rig { depth: dcam, color: ccam } = job.rig;
-    let mut head = Vec::new();
-    head.extend_from_slice(&4u32.to_le_bytes());
-    let sensor = b"mbf-pipe synthetic";
-    head.extend_from_slice(&(sensor.len() as u64).to_le_bytes());
-    head.extend_from_slice(sensor);
-    for m in [k4(&ccam.k), Matrix4::identity(), k4(&dcam.k), Matrix4::identity()] {
-        push_matrix_f32(&mut head, &m);
-    }
-    head.extend_from_slice(&2i32.to_le_bytes()); // colour: JPEG
-    head.extend_from_slice(&1i32.to_le_bytes()); // depth: zlib u16
-    for v in [ccam.width, ccam.height, dcam.width, dcam.height] {
-        head.extend_from_slice(&(v as u32).to_le_bytes());
-    }
-    head.extend_from_slice(&1000f32.to_le_bytes()); // depth shift: millimetres
-    head.extend_from_slice(&(job.poses.len() as u64).to_le_bytes());
-
-    let f = std::fs::File::create(&path).map_err(|e| Error::io(&path, e))?;
-    let mut out = std::io::BufWriter::new(f);
-    out.write_all(&head).map_err(|e| Error::io(&path, e))?;
+    let ccam = job.rig.color;
+    let mut out = SensWriter::create(&path, &job.rig, job.poses.len())?;
     let indices: Vec<usize> = (0..job.poses.len()).collect();
     for batch in indices.chunks(SENS_BATCH) {
-        let records: Vec<Vec<u8>> = batch
+        let encoded: Vec<(Vec<u8>, Vec<u8>)> = batch
             .par_iter()
             .map(|&i| {
                 let frame = job.frame(i);
-                let color = jpeg(&path, &frame.rgb, (ccam.width, ccam.height))?;
-                let depth = zlib_u16(&path, &frame.depth_mm)?;
-                let mut rec = Vec::with_capacity(64 + 32 + color.len() + depth.len());
-                push_matrix_f32(&mut rec, &recorded_or_lost(job, i));
-                let stamp = i as u64 * FRAME_MICROS;
-                for v in [stamp, stamp, color.len() as u64, depth.len() as u64] {
-                    rec.extend_from_slice(&v.to_le_bytes());
-                }
-                rec.extend_from_slice(&color);
-                rec.extend_from_slice(&depth);
-                Ok(rec)
+                Ok((jpeg(&path, &frame.rgb, (ccam.width, ccam.height))?, zlib_u16(&path, &frame.depth_mm)?))
             })
             .collect::<Result<_>>()?;
-        for rec in &records {
-            out.write_all(rec).map_err(|e| Error::io(&path, e))?;
+        for (&i, (color, depth)) in batch.iter().zip(&encoded) {
+            out.record(&recorded_or_lost(job, i), i, color, depth)?;
         }
     }
-    out.flush().map_err(|e| Error::io(&path, e))
+    out.finish()
 }
 
 #[cfg(test)]
