@@ -248,9 +248,17 @@ fn tiny_sens_dataset(root: &std::path::Path, frames: usize) -> Result<()> {
 /// Heap and peak RSS of a cold `mbf-pipe prepare` at ScanNet scale (`frames`, e.g.
 /// 2500000, tiny frames in raw `.sens` files): ingest and pairs over every frame, then
 /// prepare as runner 1 of 1 000 000, which prepares scene 0's test pairs and streams the
-/// frame table and the manifests past the rest.
+/// frame table and the manifests past the rest. Needs ~5.6 KB of temporary disk per frame.
 fn bench_prepare_memory(frames: usize) -> Result<String> {
+    let frames = frames.max(1);
     let dir = std::env::temp_dir().join(format!("mbf-bench-memory-{}", std::process::id()));
+    let result = memory_phases(&dir, frames);
+    // Also after an error: at ScanNet scale the dataset takes ~14 GB.
+    std::fs::remove_dir_all(&dir).ok();
+    result
+}
+
+fn memory_phases(dir: &std::path::Path, frames: usize) -> Result<String> {
     let (root, work) = (dir.join("data"), dir.join("work"));
     let t = Instant::now();
     tiny_sens_dataset(&root, frames)?;
@@ -288,7 +296,6 @@ fn bench_prepare_memory(frames: usize) -> Result<String> {
         let s = crate::prep::run::run_on_manifests(&root, &work, &opts, Instant::now())?;
         Ok(format!("{} frames written, {} rejects", s.frames_written, s.rejects))
     })?;
-    std::fs::remove_dir_all(&dir).ok();
     Ok(format!(
         "bench prepare-memory: {frames} frames in {} raw .sens scenes (written in {setup_s:.0} s); peak RSS of the \
          process {:.0} MB\n{}",

@@ -161,6 +161,15 @@ fn three_shards_one_by_one_equal_one_run_and_kill_9_resumes_to_the_same_bytes() 
     for i in 0..3 {
         let s = run::run(&root, &sharded, &PrepareOptions { shard: (i, 3), ..opts() }).unwrap();
         assert_eq!(s.index_complete, i == 2, "the index completes with the last shard");
+        if i < 2 {
+            let index = shards_dir(&sharded).join(run::INDEX_FILE);
+            let leftovers: Vec<_> = std::fs::read_dir(shards_dir(&sharded))
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(run::INDEX_FILE))
+                .collect();
+            assert!(!index.exists() && leftovers.is_empty(), "no index while waiting: {leftovers:?}");
+        }
     }
     assert_eq!(differing(&shard_bytes(&sharded), &reference), Vec::<String>::new());
     assert!(matches!(run::merge_index(&sharded).unwrap(), run::IndexState::Complete(n) if n > 0));

@@ -128,20 +128,24 @@ pub fn fingerprint(scenes: &[SceneSource], opts: &IngestOptions) -> Result<Strin
     h.bytes(env!("CARGO_PKG_VERSION").as_bytes());
     h.bytes(format!("{opts:?}").as_bytes());
     for s in scenes {
-        hash_files(&s.dir, &mut h)?;
+        visit_files(&s.dir, &mut |p| {
+            let m = std::fs::metadata(p).map_err(|e| Error::io(p, e))?;
+            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            h.bytes(format!("{}|{}|{:?}\n", p.display(), m.len(), mtime).as_bytes());
+            Ok(())
+        })?;
     }
     Ok(h.hex())
 }
 
-fn hash_files(dir: &Path, h: &mut crate::io::Fnv) -> Result<()> {
+/// Every file below `dir`, depth first in name order, which is sorted path order.
+fn visit_files(dir: &Path, f: &mut dyn FnMut(&Path) -> Result<()>) -> Result<()> {
     for e in sorted_entries(dir)? {
         let p = e.path();
         if p.is_dir() {
-            hash_files(&p, h)?;
+            visit_files(&p, f)?;
         } else {
-            let m = std::fs::metadata(&p).map_err(|e| Error::io(&p, e))?;
-            let mtime = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
-            h.bytes(format!("{}|{}|{:?}\n", p.display(), m.len(), mtime).as_bytes());
+            f(&p)?;
         }
     }
     Ok(())
@@ -253,4 +257,27 @@ fn scannet_export(s: &SceneSource, rejects: &mut Vec<Reject>) -> Result<Vec<Cand
     }
     out.sort_by_key(|c| c.frame_id);
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn files_are_visited_in_sorted_path_order() {
+        let tmp = tempfile::tempdir().unwrap();
+        for f in ["a/x", "a/y/z", "a.txt", "a-b", "B", "a0/q", "ab"] {
+            let p = tmp.path().join(f);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(&p, f).unwrap();
+        }
+        let mut seen = Vec::new();
+        visit_files(tmp.path(), &mut |p| Ok(seen.push(p.to_owned()))).unwrap();
+        let mut sorted = seen.clone();
+        sorted.sort();
+        assert_eq!(seen.len(), 7);
+        assert_eq!(seen, sorted);
+        // Not plain string order: "a-b" < "a/x" as strings, but a folder's files come first.
+        assert!(seen.iter().position(|p| p.ends_with("a/x")) < seen.iter().position(|p| p.ends_with("a-b")));
+    }
 }

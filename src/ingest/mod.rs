@@ -152,7 +152,8 @@ pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSumma
     }
     progress.finish_and_clear();
     writer.finish()?;
-    sort_rejects(&mut rejects);
+    // Stable: equal keys keep the order they were found in, within one scene's group.
+    rejects.sort_by(|a, b| (&a.path, a.frame).cmp(&(&b.path, b.frame)));
     table::write_rejects(&work.join(REJECTS_FILE), &rejects)?;
     let summary = IngestSummary {
         data_root: root.to_owned(),
@@ -166,10 +167,4 @@ pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSumma
     // Written last: its presence with a matching fingerprint marks the tables complete.
     crate::io::write_json_atomic(&summary_path, &summary)?;
     Ok(summary)
-}
-
-/// Rejects in (path, frame) order; whole-row order breaks ties, so the table does not
-/// depend on the order in which they were found.
-pub fn sort_rejects(rejects: &mut [Reject]) {
-    rejects.sort_by(|a, b| (&a.path, a.frame, &a.stage, &a.reason).cmp(&(&b.path, b.frame, &b.stage, &b.reason)));
 }

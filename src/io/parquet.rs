@@ -307,22 +307,22 @@ pub fn row_count(path: &Path) -> Result<usize> {
 
 /// Reads a whole Parquet file into one batch, with typed, named column access.
 pub fn read_table(path: &Path) -> Result<Table> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.with_batch_size(65536).build())
-        .map_err(|e| pq_err(path, e))?;
-    let schema = reader.schema();
-    let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| pq_err(path, e))?;
-    let batch = arrow::compute::concat_batches(&schema, &batches).map_err(|e| pq_err(path, e))?;
-    Ok(Table { path: path.to_owned(), batch })
+    read_projected(path, None)
 }
 
 /// Only the named columns of a Parquet file, as one table (the others are not decoded).
 pub fn read_columns(path: &Path, names: &[&str]) -> Result<Table> {
+    read_projected(path, Some(names))
+}
+
+fn read_projected(path: &Path, names: Option<&[&str]>) -> Result<Table> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| pq_err(path, e))?;
-    let mask = parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
-    let reader = b.with_projection(mask).with_batch_size(65536).build().map_err(|e| pq_err(path, e))?;
+    let mut b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| pq_err(path, e))?;
+    if let Some(names) = names {
+        let mask = parquet::arrow::ProjectionMask::columns(b.parquet_schema(), names.iter().copied());
+        b = b.with_projection(mask);
+    }
+    let reader = b.with_batch_size(65536).build().map_err(|e| pq_err(path, e))?;
     let schema = reader.schema();
     let batches = reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| pq_err(path, e))?;
     let batch = arrow::compute::concat_batches(&schema, &batches).map_err(|e| pq_err(path, e))?;
@@ -412,20 +412,27 @@ mod tests {
     #[test]
     fn record_writer_gives_the_bytes_of_a_whole_table() {
         let dir = tempfile::tempdir().unwrap();
+        // Strings, nulls and lists; groups of 1100 rows span several 1024-row write batches.
         let to_batch = |v: &[i64]| {
-            TableBuilder::new().i64("i", v.iter().copied()).list_f64("l", v.iter().map(|&x| [x as f64])).finish()
+            TableBuilder::new()
+                .i64("i", v.iter().copied())
+                .str("s", v.iter().map(|x| format!("s{}", x % 97)))
+                .opt_i64("o", v.iter().map(|&x| (x % 3 != 0).then_some(x)))
+                .list_f64("l", v.iter().map(|&x| vec![x as f64; x.rem_euclid(4) as usize]))
+                .finish()
         };
-        let rows: Vec<i64> = (0..10).map(|i| i * 7 - 20).collect();
-        for n in [0, 2, 3, 10] {
+        let rows: Vec<i64> = (0..2500).map(|i| i * 7 - 20).collect();
+        for n in [0, 2, 1100, 2500] {
             let (a, b) = (dir.path().join(format!("a{n}.parquet")), dir.path().join(format!("b{n}.parquet")));
-            write_table(&a, &to_batch(&rows[..n]).unwrap(), 3).unwrap();
-            let mut w = RecordWriter::create(&b, 3, to_batch).unwrap();
+            write_table(&a, &to_batch(&rows[..n]).unwrap(), 1100).unwrap();
+            let mut w = RecordWriter::create(&b, 1100, to_batch).unwrap();
             w.extend(rows[..n].iter().copied()).unwrap();
             w.finish().unwrap();
             assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "{n} rows");
             let f = std::fs::File::open(&b).unwrap();
             let meta = ParquetRecordBatchReaderBuilder::try_new(f).unwrap().metadata().clone();
-            assert_eq!(meta.num_row_groups(), n.div_ceil(3), "{n} rows");
+            assert_eq!(meta.num_row_groups(), n.div_ceil(1100), "{n} rows");
+            assert_eq!(read_columns(&b, &["o"]).unwrap().batch.num_columns(), 1);
         }
     }
 }

@@ -142,17 +142,19 @@ impl SplitRule {
         })
     }
 
-    /// The split of a frame, and whether a `<split>/scans/` folder said so.
+    /// The split of a frame, and whether it lies in a `<split>/scans/` folder (which names
+    /// the split of a ScanNet frame only).
     fn split_of(&self, f: &FrameRecord) -> (Option<Split>, bool) {
         match self {
             SplitRule::Tagged(m) => (m.get(&f.scene), false),
-            SplitRule::Defaults { three_dmatch, .. } if f.dataset == Dataset::ThreeDMatch => {
-                (three_dmatch.get(&f.scene), false)
+            SplitRule::Defaults { three_dmatch, scannet } => {
+                let folder = splits::folder_split(&frame_dir(f));
+                let split = match f.dataset {
+                    Dataset::ThreeDMatch => three_dmatch.get(&f.scene),
+                    Dataset::ScanNet => folder.or_else(|| scannet.get(&f.scene)),
+                };
+                (split, folder.is_some())
             }
-            SplitRule::Defaults { scannet, .. } => match splits::folder_split(&frame_dir(f)) {
-                Some(s) => (Some(s), true),
-                None => (scannet.get(&f.scene), false),
-            },
         }
     }
 
@@ -258,14 +260,15 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
             }
             last = Some((f.scene.clone(), f.sequence.clone(), f.frame_id));
             listed.offer(&f, row);
-            match rule.split_of(&f) {
-                (Some(split), folder) => {
-                    from_folder |= folder;
-                    let (frames, rows) = &mut seq[split as usize];
+            let (split, folder) = rule.split_of(&f);
+            from_folder |= folder;
+            match split {
+                Some(split) => {
+                    let (frames, rows) = &mut seq[Split::ALL.iter().position(|&s| s == split).expect("a split")];
                     frames.push(f);
                     rows.push(row);
                 }
-                (None, _) => {
+                None => {
                     if !unassigned.contains_key(&f.scene) {
                         unassigned.insert(f.scene.clone(), frame_dir(&f));
                     }
@@ -376,19 +379,66 @@ mod tests {
         assert_eq!(p.iter().map(|x| x.pair_id).collect::<Vec<_>>(), (0..21).collect::<Vec<u64>>());
     }
 
+    /// Writes `frames` as `work`'s ingest output.
+    fn ingested(work: &Path, frames: Vec<FrameRecord>) {
+        let mut w = ingest::table::frames_writer(&work.join(ingest::FRAMES_FILE)).unwrap();
+        w.extend(frames).unwrap();
+        w.finish().unwrap();
+        ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &[]).unwrap();
+    }
+
+    #[test]
+    fn sequences_follow_the_frame_table_and_a_scene_may_span_two_split_folders() {
+        let tmp = tempfile::tempdir().unwrap();
+        let work = tmp.path();
+        // 3DMatch "lab" before "lab2" (as frames.parquet sorts them), though "lab2_seq-01"
+        // sorts before "lab_seq-01" as a string.
+        let seq = |scene: &str, n| {
+            let mut f = frames(Dataset::ThreeDMatch, &format!("{scene}_seq-01"), n);
+            f.iter_mut().for_each(|r| r.scene = scene.into());
+            f
+        };
+        let mut all = seq("lab", 50);
+        all.extend(seq("lab2", 45));
+        // ScanNet "s": frames 0..60 under train/scans, 60..110 under valid/scans.
+        let mut s = frames(Dataset::ScanNet, "s", 110);
+        for (i, r) in s.iter_mut().enumerate() {
+            let split = if i < 60 { "train" } else { "valid" };
+            let pose = PathBuf::from(format!("/d/{split}/scans/s/pose/{i}.txt"));
+            r.source = ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose };
+        }
+        all.extend(s);
+        ingested(work, all);
+        std::fs::write(work.join("splits.txt"), "TRAIN, lab\nTRAIN, lab2\n").unwrap();
+        // With splits.txt the ScanNet scene is in no list; without it, the folders decide.
+        let tagged = build_manifests(work, work, &PairsOptions::default(), String::new()).unwrap();
+        assert_eq!(tagged.counts["train"], 10 + 5);
+        let train = read_manifest(work, "train").unwrap();
+        let order: Vec<(&str, u64)> = train.iter().map(|p| (p.scene.as_str(), p.pair_id)).collect();
+        assert_eq!((order[0], order[10]), (("lab", 0), ("lab2", 10)));
+        assert_eq!((train[10].row0, train[10].row1), (Some(70), Some(50)));
+        assert_eq!(tagged.rejects, 1, "scene s");
+        std::fs::remove_file(work.join("splits.txt")).unwrap();
+        let folders = build_manifests(work, work, &PairsOptions::default(), String::new()).unwrap();
+        assert!(folders.split_source.ends_with("ScanNet <split>/scans folders"), "{}", folders.split_source);
+        // lab and lab2 are in no list now; s: 60 train frames -> 20 pairs, 50 valid -> 1 (kept).
+        assert_eq!((folders.counts["train"], folders.counts["valid"]), (20, 1));
+        let valid = read_manifest(work, "valid").unwrap();
+        assert_eq!((valid[0].frame0, valid[0].frame1, valid[0].row1), (80, 60, Some(95 + 60)));
+    }
+
     #[test]
     fn a_frame_table_out_of_order_is_an_error_naming_it() {
         let tmp = tempfile::tempdir().unwrap();
         let work = tmp.path();
         let mut f = frames(Dataset::ThreeDMatch, "a", 50);
         f.swap(10, 30);
-        let mut w = ingest::table::frames_writer(&work.join(ingest::FRAMES_FILE)).unwrap();
-        w.extend(f).unwrap();
-        w.finish().unwrap();
-        ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &[]).unwrap();
+        ingested(work, f);
         std::fs::write(work.join("s.txt"), "TRAIN, a\n").unwrap();
         let opts = PairsOptions { split_file: Some(work.join("s.txt")), ..Default::default() };
         let e = build_manifests(work, work, &opts, String::new()).unwrap_err().to_string();
         assert!(e.contains("frames.parquet") && e.contains("row 11") && e.contains("not sorted"), "{e}");
+        let left = std::fs::read_dir(work.join("manifests")).map(|d| d.count()).unwrap_or(0);
+        assert_eq!(left, 0, "no manifest and no temporary left");
     }
 }

@@ -54,7 +54,7 @@ pub fn parse(path: &Path, text: &str) -> Result<Vec<ListedPair>> {
 }
 
 /// Where a listed frame was found in `frames.parquet`.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 struct Found {
     row: usize,
     dataset: Dataset,
@@ -133,5 +133,43 @@ mod tests {
         assert!((p.gt[(0, 0)] - 0.97598).abs() < 1e-12 && (p.gt[(2, 3)] - 0.54255).abs() < 1e-12);
         let e = parse(Path::new("sg.txt"), "a b c").unwrap_err().to_string();
         assert!(e.contains("sg.txt") && e.contains("line 1"), "{e}");
+    }
+
+    #[test]
+    fn listed_frames_are_found_by_scene_and_id_and_missing_ones_rejected() {
+        let k = crate::geom::Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 };
+        let frame = |scene: &str, sequence: &str, id| FrameRecord {
+            dataset: Dataset::ScanNet,
+            scene: scene.into(),
+            sequence: sequence.into(),
+            frame_id: id,
+            source: crate::ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose: "p".into() },
+            color_k: k,
+            depth_k: k,
+            color_size: (1, 1),
+            depth_size: (1, 1),
+            depth_scale: 1000.0,
+            pose: crate::geom::Pose::identity(),
+        };
+        let pair = |s0: &str, f0, s1: &str, f1| ListedPair {
+            scene0: s0.into(),
+            frame0: f0,
+            scene1: s1.into(),
+            frame1: f1,
+            gt: crate::geom::Pose::identity(),
+        };
+        let listed = vec![pair("a", 5, "a", 9), pair("a", 5, "b", 1), pair("b", 2, "a", 9)];
+        let mut lookup = FrameLookup::new(&listed);
+        // Row 3 repeats (a, 9) in another sequence: the later row wins.
+        let table = [frame("a", "a", 5), frame("a", "a", 9), frame("b", "b", 2), frame("a", "a2", 9)];
+        for (row, f) in table.iter().enumerate() {
+            lookup.offer(f, row);
+        }
+        let (pairs, rejects) = import(Path::new("sg.txt"), listed, &lookup);
+        let got: Vec<_> = pairs.iter().map(|p| (p.pair_id, p.scene.as_str(), p.row0, p.row1)).collect();
+        assert_eq!(got, vec![(0, "a", Some(0), Some(3)), (1, "b", Some(2), Some(3))]);
+        assert_eq!(pairs[0].sequence, "a");
+        assert_eq!(rejects.len(), 1);
+        assert!(rejects[0].reason.contains("pair 1") && rejects[0].reason.contains("b/1"), "{}", rejects[0].reason);
     }
 }

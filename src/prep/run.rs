@@ -566,56 +566,54 @@ pub enum IndexState {
 pub fn merge_index(work: &Path) -> Result<IndexState> {
     let dir = shards_dir(work);
     let plan: Vec<String> = crate::io::read_json(&dir.join(PLAN_FILE))?;
-    // One marker at a time, straight into the index's row groups: memory does not grow
-    // with the dataset. A missing marker abandons the index (its temporary is removed).
-    let mut index = Some(RecordWriter::create(&dir.join(INDEX_FILE), 1 << 20, index_batch)?);
-    let mut missing = Vec::new();
+    let missing: Vec<&String> = plan.iter().filter(|f| valid_marker(&dir, f, None, None, false).is_none()).collect();
+    if let Some(first) = missing.first() {
+        return Ok(IndexState::Waiting { missing: missing.len(), planned: plan.len(), first: first.to_string() });
+    }
+    // Marker by marker (each read a second time) straight into the index's row groups:
+    // memory does not grow with the dataset.
+    let mut index = RecordWriter::create(&dir.join(INDEX_FILE), 1 << 20, index_batch)?;
     let mut rejects = Vec::new();
     let mut rows = 0;
+    let mut names: (std::sync::Arc<str>, std::sync::Arc<str>) = Default::default();
     for f in &plan {
-        let Some(m) = valid_marker(&dir, f, None, None, false) else {
-            missing.push(f.clone());
-            index = None;
-            continue;
-        };
-        if let Some(w) = index.as_mut() {
-            rows += m.frames.len();
-            let file = std::sync::Arc::new(m.file);
-            for (row, (scene, sequence, frame_id)) in m.frames.into_iter().enumerate() {
-                w.push(IndexRow { split: m.split, scene, sequence, frame_id, file: file.clone(), row })?;
+        let m = valid_marker(&dir, f, None, None, false).ok_or_else(|| {
+            Error::format(&dir.join(f), "its completion marker went missing while the index was being built")
+        })?;
+        rows += m.frames.len();
+        let file: std::sync::Arc<str> = m.file.into();
+        for (row, (scene, sequence, frame_id)) in m.frames.into_iter().enumerate() {
+            // A scene's rows share one copy of its names.
+            if *names.0 != *scene || *names.1 != *sequence {
+                names = (scene.into(), sequence.into());
             }
-            rejects.extend(
-                m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())),
-            );
+            let (scene, sequence) = names.clone();
+            index.push(IndexRow { split: m.split, scene, sequence, frame_id, file: file.clone(), row })?;
         }
+        rejects.extend(m.rejects.iter().map(|(s, f, why)| Reject::new("prepare", Path::new(s), Some(*f), why.clone())));
     }
-    match index {
-        None => Ok(IndexState::Waiting { missing: missing.len(), planned: plan.len(), first: missing.swap_remove(0) }),
-        Some(w) => {
-            w.finish()?;
-            ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
-            Ok(IndexState::Complete(rows))
-        }
-    }
+    index.finish()?;
+    ingest::table::write_rejects(&dir.join("rejects.parquet"), &rejects)?;
+    Ok(IndexState::Complete(rows))
 }
 
 /// A row of `index.parquet`.
 struct IndexRow {
     split: Split,
-    scene: String,
-    sequence: String,
+    scene: std::sync::Arc<str>,
+    sequence: std::sync::Arc<str>,
     frame_id: i64,
-    file: std::sync::Arc<String>,
+    file: std::sync::Arc<str>,
     row: usize,
 }
 
 fn index_batch(rows: &[IndexRow]) -> Result<arrow::record_batch::RecordBatch> {
     TableBuilder::new()
         .str("split", rows.iter().map(|r| r.split.as_str()))
-        .str("scene", rows.iter().map(|r| r.scene.as_str()))
-        .str("sequence", rows.iter().map(|r| r.sequence.as_str()))
+        .str("scene", rows.iter().map(|r| &*r.scene))
+        .str("sequence", rows.iter().map(|r| &*r.sequence))
         .i64("frame_id", rows.iter().map(|r| r.frame_id))
-        .str("file", rows.iter().map(|r| r.file.as_str()))
+        .str("file", rows.iter().map(|r| &*r.file))
         .i64("row", rows.iter().map(|r| r.row as i64))
         .finish()
 }
@@ -651,22 +649,32 @@ pub fn verify(work: &Path) -> Result<String> {
     if problems.is_empty() {
         Ok(format!("verify: {} files, {frames} frames: all consistent", files.len()))
     } else {
+        // Stable: a file's problems stay in index order; files in name order.
+        problems.sort_by(|a, b| a.0.cmp(&b.0));
+        let problems: Vec<String> = problems.into_iter().map(|(_, p)| p).collect();
         Err(Error::format(&dir, format!("{} problems:\n  {}", problems.len(), problems.join("\n  "))))
     }
 }
 
 /// One shard against its marker and the index rows (row, sequence, frame id) naming it.
-fn verify_file(dir: &Path, file: &str, entries: &[(usize, String, i64)], problems: &mut Vec<String>) -> Result<()> {
+/// Problems are (file, message).
+fn verify_file(
+    dir: &Path,
+    file: &str,
+    entries: &[(usize, String, i64)],
+    problems: &mut Vec<(String, String)>,
+) -> Result<()> {
     let path = dir.join(file);
+    let mut problem = |p: String| problems.push((file.to_owned(), p));
     if valid_marker(dir, file, None, None, true).is_none() {
-        problems.push(format!("{}: no marker, or size or hash differs from it", path.display()));
+        problem(format!("{}: no marker, or size or hash differs from it", path.display()));
         return Ok(());
     }
     let t = read_columns(&path, &["sequence", "frame_id"])?;
     let (sc, id) = (t.str("sequence")?, t.i64("frame_id")?);
     for (row, seq, fid) in entries {
         if *row >= t.num_rows() || sc.value(*row) != seq || id.value(*row) != *fid {
-            problems.push(format!("{}: row {row} is not {seq}/{fid}", path.display()));
+            problem(format!("{}: row {row} is not {seq}/{fid}", path.display()));
         }
     }
     Ok(())

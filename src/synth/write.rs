@@ -168,6 +168,9 @@ fn push_matrix_f32(buf: &mut Vec<u8>, m: &Matrix4<f64>) {
 pub struct SensWriter {
     path: std::path::PathBuf,
     out: std::io::BufWriter<std::fs::File>,
+    /// Records the header announced, and records written.
+    frames: usize,
+    written: usize,
 }
 
 impl SensWriter {
@@ -192,7 +195,7 @@ impl SensWriter {
         let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
         let mut out = std::io::BufWriter::new(f);
         out.write_all(&head).map_err(|e| Error::io(path, e))?;
-        Ok(SensWriter { path: path.to_owned(), out })
+        Ok(SensWriter { path: path.to_owned(), out, frames, written: 0 })
     }
 
     /// One frame record: its camera-to-world pose, frame number (for the timestamps) and
@@ -207,10 +210,15 @@ impl SensWriter {
         for part in [&rec[..], color, depth] {
             self.out.write_all(part).map_err(|e| Error::io(&self.path, e))?;
         }
+        self.written += 1;
         Ok(())
     }
 
     pub fn finish(mut self) -> Result<()> {
+        if self.written != self.frames {
+            let why = format!("{} frame records written, the header says {}", self.written, self.frames);
+            return Err(Error::format(&self.path, why));
+        }
         self.out.flush().map_err(|e| Error::io(&self.path, e))
     }
 }
