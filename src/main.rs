@@ -267,6 +267,7 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    mbf_pipe::alloc::retain_freed_memory();
     if let Some(j) = cli.jobs {
         rayon::ThreadPoolBuilder::new().num_threads(j).build_global()?;
     }
@@ -326,7 +327,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     keep_negative_depth,
                     ..PrepareOptions::default()
                 };
-                mbf_pipe::alloc::retain_freed_memory();
                 let s = prep::run::run(&root, &out, &opts)?;
                 println!("{}", mbf_pipe::pipeline::describe_prepare(&s, &out));
             }
