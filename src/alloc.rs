@@ -4,7 +4,7 @@
 
 use std::alloc::{GlobalAlloc, Layout};
 
-/// The allocator underneath the counters.
+// The allocator underneath the counters.
 use mimalloc::MiMalloc as Inner;
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
 

@@ -106,7 +106,6 @@ fn bench_prepare(frames: usize) -> Result<String> {
         ..Default::default()
     };
     crate::pairs::run(&dir, &work, &opts.pairs)?;
-    crate::alloc::retain_freed_memory();
     let (t, before) = (Instant::now(), CpuClock::now());
     let s = crate::prep::run::run(&dir, &work, &opts)?;
     let whole = s.frames_written as f64 / t.elapsed().as_secs_f64();
@@ -263,7 +262,6 @@ fn memory_phases(dir: &std::path::Path, frames: usize) -> Result<String> {
     let t = Instant::now();
     tiny_sens_dataset(&root, frames)?;
     let setup_s = t.elapsed().as_secs_f64();
-    crate::alloc::retain_freed_memory();
     let base = crate::alloc::live();
     let mut lines = Vec::new();
     let mut phase = |name: &str, f: &mut dyn FnMut() -> Result<String>| -> Result<()> {
