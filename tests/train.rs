@@ -69,6 +69,8 @@ fn killed_and_resumed_run_ends_with_the_uninterrupted_weights() {
     assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
     assert!(String::from_utf8_lossy(&resumed.stdout).contains("resumed at step"));
     assert_eq!(tensors(&a.join("last.safetensors")), tensors(&ckpt), "resumed weights differ");
+    // Whole files too: metadata included, written by different processes.
+    assert!(std::fs::read(a.join("last.safetensors")).unwrap() == std::fs::read(&ckpt).unwrap(), "checkpoint bytes");
     assert_eq!(
         std::fs::read_to_string(b.join("metrics.csv")).unwrap().lines().filter(|l| l.contains(",train,")).count(),
         5

@@ -52,7 +52,27 @@ pub fn save(path: &Path, vars: &BTreeMap<String, Var>, adam: &Adam, net: &NetCon
     meta.insert(STATE_KEY.to_string(), serde_json::to_string(state).map_err(|e| fail(&e))?);
     meta.insert("mbf_pipe.adam".to_string(), serde_json::to_string(&(&adam.cfg, adam.step)).map_err(|e| fail(&e))?);
     let buf = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| fail(&e))?;
-    crate::io::write_bytes_atomic(path, &buf)
+    crate::io::write_bytes_atomic(path, &sorted_metadata(buf).map_err(|e| fail(&e))?)
+}
+
+/// safetensors writes its metadata in HashMap order, which changes from process to process:
+/// the header is rewritten with the metadata keys sorted (the same length: only the order of
+/// its entries moves), so that the same run gives the same bytes.
+fn sorted_metadata(mut buf: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
+    let n = buf.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize);
+    let n = n.filter(|&n| 8 + n <= buf.len()).ok_or("truncated header")?;
+    let mut header: serde_json::Value = serde_json::from_slice(&buf[8..8 + n]).map_err(|e| e.to_string())?;
+    if let Some(serde_json::Value::Object(m)) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> = std::mem::take(m).into_iter().collect();
+        *m = sorted.into_iter().collect();
+    }
+    let text = serde_json::to_string(&header).map_err(|e| e.to_string())?;
+    if text.len() > n {
+        return Err(format!("rewritten header is {} bytes, the original {n}", text.len()));
+    }
+    buf[8..8 + text.len()].copy_from_slice(text.as_bytes());
+    buf[8 + text.len()..8 + n].fill(b' ');
+    Ok(buf)
 }
 
 /// A checkpoint's network tensors (by reference name), Adam state and run state.
@@ -87,4 +107,33 @@ pub fn load(path: &Path) -> Result<Loaded> {
         }
     }
     Ok(Loaded { tensors, adam, net, state })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_state_gives_the_same_bytes_and_loads_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = Var::from_vec(vec![1f32, -2.0, 3.5], 3, &Device::Cpu).unwrap();
+        let vars: BTreeMap<String, Var> = [("a.weight".to_string(), w)].into_iter().collect();
+        let adam = Adam::new(AdamConfig::default());
+        let state = TrainState { step: 7, best_val: Some(0.25), best_step: Some(5) };
+        // Each save builds a new metadata HashMap, with its own random order.
+        let files: Vec<Vec<u8>> = (0..6)
+            .map(|i| {
+                let p = dir.path().join(format!("c{i}.safetensors"));
+                save(&p, &vars, &adam, &NetConfig::default(), &state).unwrap();
+                std::fs::read(p).unwrap()
+            })
+            .collect();
+        assert!(files.iter().all(|f| *f == files[0]), "bytes differ between saves");
+        let head = String::from_utf8_lossy(&files[0][8..]).into_owned();
+        let at = |k: &str| head.find(k).unwrap();
+        assert!(at("mbf_pipe.adam") < at(CONFIG_KEY) && at(CONFIG_KEY) < at(STATE_KEY), "sorted keys");
+        let back = load(&dir.path().join("c0.safetensors")).unwrap();
+        assert_eq!(back.state, state);
+        assert_eq!(back.tensors["a.weight"].to_vec1::<f32>().unwrap(), vec![1.0, -2.0, 3.5]);
+    }
 }
