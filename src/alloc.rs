@@ -80,7 +80,12 @@ mod tests {
     fn the_purge_delay_option_is_the_one_set() {
         use libmimalloc_sys::{mi_option_get, mi_option_t};
         // It and its neighbours by their defaults (v3 options.c): eager_commit_delay (14) = 1,
-        // purge_delay (15) = 1000 ms, use_numa_nodes (16) = 0.
+        // purge_delay (15) = 1000 ms, use_numa_nodes (16) = 0. MIMALLOC_* variables in the
+        // environment would change them: the check is skipped then.
+        if std::env::vars().any(|(k, _)| k.starts_with("MIMALLOC_")) {
+            eprintln!("skipped: MIMALLOC_* variables are set");
+            return;
+        }
         // SAFETY: reads an allocator option.
         let get = |o: mi_option_t| unsafe { mi_option_get(o) };
         assert_eq!((get(14), get(15), get(16)), (1, 1000, 0));

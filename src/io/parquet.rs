@@ -212,8 +212,9 @@ impl StreamingWriter {
 
     /// [`StreamingWriter::write`] one row at a time, for tables of large rows (a shard
     /// frame holds millions of values): the writer's level and index buffers then hold one
-    /// row's values (a few MB, reused from the heap) instead of a whole group's, which the
-    /// allocator would map fresh, page-faulting every page, for every column of every group.
+    /// row's values (a few MB, reused from the heap) instead of a whole group's, which glibc's
+    /// allocator (before mimalloc) mapped fresh, page-faulting every page, for every column
+    /// of every group; smaller buffers also stay in cache.
     pub fn write_rows(&mut self, batch: &RecordBatch) -> Result<()> {
         let w = self.w.as_mut().expect("not finished");
         for i in 0..batch.num_rows() {

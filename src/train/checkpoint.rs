@@ -56,8 +56,10 @@ pub fn save(path: &Path, vars: &BTreeMap<String, Var>, adam: &Adam, net: &NetCon
 }
 
 /// safetensors writes its metadata in HashMap order, which changes from process to process:
-/// the header is rewritten with the metadata keys sorted (the same length: only the order of
-/// its entries moves), so that the same run gives the same bytes.
+/// the header is rewritten with sorted keys, so that the same run gives the same bytes. The
+/// text keeps its length (only entries move), and readers locate tensors by their offsets,
+/// not by their order. The explicit sort keeps the metadata sorted even if serde_json's
+/// `preserve_order` were enabled; its default map sorts every object anyway.
 fn sorted_metadata(mut buf: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
     let n = buf.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize);
     let n = n.filter(|&n| 8 + n <= buf.len()).ok_or("truncated header")?;
