@@ -233,7 +233,7 @@ fn tiny_sens_dataset(root: &std::path::Path, frames: usize) -> Result<()> {
         splits.push_str(&format!("{}, {name}\n", if scene == 0 { "TEST" } else { "TRAIN" }));
         let n = MEMORY_PER_SCENE.min(frames - scene * MEMORY_PER_SCENE);
         let dir = root.join(&name);
-        std::fs::create_dir_all(&dir).map_err(|e| crate::error::Error::io(&dir, e))?;
+        write::mkdir(&dir)?;
         let mut w = write::SensWriter::create(&dir.join(format!("{name}.sens")), &rig, n)?;
         for i in 0..n {
             let pose = nalgebra::Translation3::new(0.002 * i as f64, 0.0, 0.0).to_homogeneous();
@@ -272,7 +272,7 @@ fn memory_phases(dir: &std::path::Path, frames: usize) -> Result<String> {
         lines.push(format!(
             "  {name:<8} heap peak {:6.1} MB ({:5.1} bytes per frame), {:6.1} s: {what}",
             peak as f64 / 1e6,
-            peak as f64 / frames.max(1) as f64,
+            peak as f64 / frames as f64,
             t.elapsed().as_secs_f64()
         ));
         Ok(())

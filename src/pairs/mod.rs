@@ -61,6 +61,11 @@ impl PairBuilder {
         PairBuilder { split, next_id: 0, scannet_seen: 0 }
     }
 
+    /// Pairs built so far.
+    pub fn count(&self) -> usize {
+        self.next_id as usize
+    }
+
     /// The pairs of one sequence: its valid frames of this split sorted by id, and their
     /// rows in `frames.parquet`.
     pub fn sequence(&mut self, frames: &[FrameRecord], rows: &[usize]) -> Vec<PairRecord> {
@@ -226,19 +231,18 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
     let mut outputs = Vec::new();
     for split in Split::ALL {
         let w = table::manifest_writer(&manifest_path(work, split.as_str()))?;
-        outputs.push((PairBuilder::new(split), w, 0usize));
+        outputs.push((PairBuilder::new(split), w));
     }
     let mut unassigned = BTreeMap::<String, PathBuf>::new();
     let mut from_folder = false;
     // The sequence being read, split by split in `Split::ALL` order, as `outputs` (a scene's
     // `<split>/scans` folders could name two splits).
     let mut seq: [(Vec<FrameRecord>, Vec<usize>); 3] = Default::default();
+    // The (scene, sequence) being read, and the last frame id.
     let mut last: Option<(String, String, i64)> = None;
     let mut finish_sequence = |seq: &mut [(Vec<FrameRecord>, Vec<usize>); 3]| -> Result<()> {
-        for ((frames, rows), (builder, w, n)) in seq.iter_mut().zip(outputs.iter_mut()) {
-            let pairs = builder.sequence(frames, rows);
-            *n += pairs.len();
-            w.extend(pairs)?;
+        for ((frames, rows), (builder, w)) in seq.iter_mut().zip(outputs.iter_mut()) {
+            w.extend(builder.sequence(frames, rows))?;
             frames.clear();
             rows.clear();
         }
@@ -247,18 +251,23 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
     let mut row = 0;
     for batch in ingest::table::stream_frames(&frames_path)? {
         for f in batch? {
-            if let Some((scene, sequence, id)) = &last {
-                if (scene, sequence, *id) > (&f.scene, &f.sequence, f.frame_id) {
-                    return Err(Error::format(
-                        &frames_path,
-                        format!("row {row}: not sorted by (scene, sequence, frame_id), as ingest writes it"),
-                    ));
+            match &mut last {
+                Some((scene, sequence, id)) if (&*scene, &*sequence) == (&f.scene, &f.sequence) => {
+                    if *id > f.frame_id {
+                        return Err(unsorted(&frames_path, row));
+                    }
+                    *id = f.frame_id;
                 }
-                if (scene, sequence) != (&f.scene, &f.sequence) {
-                    finish_sequence(&mut seq)?;
+                _ => {
+                    if let Some((scene, sequence, _)) = &last {
+                        if (scene, sequence) > (&f.scene, &f.sequence) {
+                            return Err(unsorted(&frames_path, row));
+                        }
+                        finish_sequence(&mut seq)?;
+                    }
+                    last = Some((f.scene.clone(), f.sequence.clone(), f.frame_id));
                 }
             }
-            last = Some((f.scene.clone(), f.sequence.clone(), f.frame_id));
             listed.offer(&f, row);
             let (split, folder) = rule.split_of(&f);
             from_folder |= folder;
@@ -288,18 +297,22 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
         ));
     }
     let mut counts = BTreeMap::new();
-    for (split, (_, w, n)) in Split::ALL.into_iter().zip(outputs) {
+    for (split, (builder, w)) in Split::ALL.into_iter().zip(outputs) {
         w.finish()?;
-        counts.insert(split.as_str().to_owned(), n);
+        counts.insert(split.as_str().to_owned(), builder.count());
     }
     for ((name, pairs_listed), list) in lists.into_iter().zip(&opts.pair_lists) {
         let (pairs, rej) = superglue::import(list, pairs_listed, &listed);
         rejects.extend(rej);
-        table::write_manifest(&manifest_path(work, &name), &pairs)?;
-        counts.insert(name, pairs.len());
+        counts.insert(name.clone(), pairs.len());
+        table::write_manifest(&manifest_path(work, &name), pairs)?;
     }
     ingest::table::write_rejects(&work.join(ingest::REJECTS_FILE), &rejects)?;
     Ok(PairsSummary { split_source, counts, rejects: rejects.len(), inputs })
+}
+
+fn unsorted(frames_path: &Path, row: usize) -> Error {
+    Error::format(frames_path, format!("row {row}: not sorted by (scene, sequence, frame_id), as ingest writes it"))
 }
 
 fn existing_manifest(work: &Path, name: &str) -> Result<PathBuf> {
@@ -343,23 +356,26 @@ mod tests {
         assert_eq!(pair_positions(41, Split::Test), vec![(20, 0)]);
     }
 
-    fn frames(dataset: Dataset, sequence: &str, n: usize) -> Vec<FrameRecord> {
+    /// A frame record with placeholder sources and an identity pose.
+    pub(super) fn frame(dataset: Dataset, scene: &str, sequence: &str, frame_id: i64) -> FrameRecord {
         let k = crate::geom::Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 };
-        (0..n)
-            .map(|i| FrameRecord {
-                dataset,
-                scene: sequence.into(),
-                sequence: sequence.into(),
-                frame_id: i as i64,
-                source: ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose: "p".into() },
-                color_k: k,
-                depth_k: k,
-                color_size: (1, 1),
-                depth_size: (1, 1),
-                depth_scale: 1000.0,
-                pose: Pose::identity(),
-            })
-            .collect()
+        FrameRecord {
+            dataset,
+            scene: scene.into(),
+            sequence: sequence.into(),
+            frame_id,
+            source: ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose: "p".into() },
+            color_k: k,
+            depth_k: k,
+            color_size: (1, 1),
+            depth_size: (1, 1),
+            depth_scale: 1000.0,
+            pose: Pose::identity(),
+        }
+    }
+
+    fn frames(dataset: Dataset, sequence: &str, n: usize) -> Vec<FrameRecord> {
+        (0..n).map(|i| frame(dataset, sequence, sequence, i as i64)).collect()
     }
 
     #[test]

@@ -137,20 +137,7 @@ mod tests {
 
     #[test]
     fn listed_frames_are_found_by_scene_and_id_and_missing_ones_rejected() {
-        let k = crate::geom::Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 };
-        let frame = |scene: &str, sequence: &str, id| FrameRecord {
-            dataset: Dataset::ScanNet,
-            scene: scene.into(),
-            sequence: sequence.into(),
-            frame_id: id,
-            source: crate::ingest::FrameSource::Files { color: "c".into(), depth: "d".into(), pose: "p".into() },
-            color_k: k,
-            depth_k: k,
-            color_size: (1, 1),
-            depth_size: (1, 1),
-            depth_scale: 1000.0,
-            pose: crate::geom::Pose::identity(),
-        };
+        let frame = |scene: &str, sequence: &str, id| super::super::tests::frame(Dataset::ScanNet, scene, sequence, id);
         let pair = |s0: &str, f0, s1: &str, f1| ListedPair {
             scene0: s0.into(),
             frame0: f0,

@@ -12,9 +12,9 @@ pub fn manifest_writer(path: &Path) -> Result<RecordWriter<PairRecord>> {
     RecordWriter::create(path, 65536, manifest_batch)
 }
 
-pub fn write_manifest(path: &Path, pairs: &[PairRecord]) -> Result<()> {
+pub fn write_manifest(path: &Path, pairs: Vec<PairRecord>) -> Result<()> {
     let mut w = manifest_writer(path)?;
-    w.extend(pairs.iter().cloned())?;
+    w.extend(pairs)?;
     w.finish()
 }
 
