@@ -6,8 +6,6 @@ use super::ops::gather::{gather_max, gather_rows, Influences, KpAggregate};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use rayon::prelude::*;
-use std::borrow::Cow;
 use std::sync::Arc;
 
 /// KPConv influence extent relative to the layer radius (KP_extent / conv_radius = 2 / 2.5).
@@ -92,14 +90,7 @@ impl KpConv {
     /// out = sum_m W_m^T (sum_nb h x_nb), divided by the count of neighbours whose feature
     /// row sums to > 0 (at least 1): the reference's normalisation, quirk included.
     pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
-        let infl = Arc::new(Geometry {
-            queries: queries.to_vec(),
-            supports: supports.to_vec(),
-            idx: t.idx.clone(),
-            k: t.width,
-            kernel: self.kernel.clone(),
-            extent: self.extent,
-        });
+        let infl = Arc::new(Geometry::new(queries, supports, t, &self.kernel, self.extent));
         let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
         let agg = x.contiguous()?.apply_op1(op)?;
         let y = agg.matmul(&self.w)?;
@@ -108,36 +99,61 @@ impl KpConv {
     }
 }
 
-/// What a KPConv's influences are computed from; the aggregation asks for them in forward and
-/// again in backward, so the graph keeps 24 bytes per point instead of 4 K M (the level-0
+/// What a KPConv's influences are computed from; the aggregation asks for them a query at a
+/// time, in forward and again in backward, so that neither holds N K M floats (the level-0
 /// influences were the largest single holder of training memory, docs/BENCHMARKS.md).
 struct Geometry {
     queries: Vec<[f32; 3]>,
     supports: Vec<[f32; 3]>,
     idx: Arc<Vec<u32>>,
     k: usize,
-    kernel: Vec<[f32; 3]>,
+    /// The kernel points per axis, padded to 16 lanes so that the distance loop vectorises.
+    kernel: [[f32; 16]; 3],
+    m: usize,
     extent: f32,
 }
 
-impl Influences for Geometry {
-    /// Influences [N, K, M] of each query's neighbours on the kernel points (f32, as the
-    /// reference: the shadow neighbour sits at 1e6 and so has none).
-    fn get(&self) -> Cow<'_, [f32]> {
-        let (k, m) = (self.k, self.kernel.len());
-        let mut h = vec![0f32; self.queries.len() * k * m];
-        h.par_chunks_mut((k * m).max(1)).zip(self.queries.par_iter()).enumerate().for_each(|(i, (hi, q))| {
-            for j in 0..k {
-                let Some(s) = self.supports.get(self.idx[i * k + j] as usize) else { continue };
-                let d = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
-                for (mi, kp) in self.kernel.iter().enumerate() {
-                    let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
-                    let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-                    hi[j * m + mi] = (1.0 - dist / self.extent).max(0.0);
-                }
+impl Geometry {
+    fn new(queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table, kernel: &[[f32; 3]], extent: f32) -> Self {
+        let mut axes = [[0f32; 16]; 3];
+        // KpConv::new reads M = 15 kernel points.
+        for (mi, p) in kernel.iter().enumerate() {
+            for (a, &v) in axes.iter_mut().zip(p) {
+                a[mi] = v;
             }
-        });
-        Cow::Owned(h)
+        }
+        Geometry {
+            queries: queries.to_vec(),
+            supports: supports.to_vec(),
+            idx: t.idx.clone(),
+            k: t.width,
+            kernel: axes,
+            m: kernel.len(),
+            extent,
+        }
+    }
+}
+
+impl Influences for Geometry {
+    /// Influences [K, M] of query i's neighbours on the kernel points (f32, as the reference:
+    /// the shadow neighbour sits at 1e6 and so has none).
+    fn row(&self, i: usize, h: &mut [f32]) {
+        let (q, m) = (self.queries[i], self.m);
+        for (j, hj) in h.chunks_exact_mut(m).enumerate().take(self.k) {
+            let Some(s) = self.supports.get(self.idx[i * self.k + j] as usize) else {
+                hj.fill(0.0);
+                continue;
+            };
+            let d = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
+            let [kx, ky, kz] = &self.kernel;
+            let mut lanes = [0f32; 16];
+            for l in 0..16 {
+                let e = [d[0] - kx[l], d[1] - ky[l], d[2] - kz[l]];
+                let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+                lanes[l] = (1.0 - dist / self.extent).max(0.0);
+            }
+            hj.copy_from_slice(&lanes[..m]);
+        }
     }
 }
 

@@ -1,28 +1,131 @@
 //! Activations with torch's derivative at 0: candle's relu passes the gradient where x == 0
 //! (its mask is x >= 0) and its leaky_relu, built from maximum/minimum, passes both branches
-//! there (1.1 x). Here the masks are x > 0, held constant.
+//! there (1.1 x). Here the masks are x > 0, and each activation is one fused, parallel op.
 
-use candle_core::{Result, Tensor};
+use super::{fwd1, fwd2, Kernel1, Kernel2, Real};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use rayon::prelude::*;
 
-fn positive(x: &Tensor) -> Result<Tensor> {
-    x.gt(0.0)?.to_dtype(x.dtype())
+/// Elements per parallel task.
+const TASK: usize = 1 << 15;
+
+/// y = x where x > 0, else x s (relu: s = 0): one pass instead of candle's mask, cast and
+/// three arithmetic passes. x s rather than 0 keeps relu's -0 for negative x, as x * mask did.
+#[derive(Clone, Copy)]
+struct Leaky(f64);
+
+/// The backward of [`Leaky`] on (dy, x): dy where x > 0, else dy s.
+struct LeakyGrad(f64);
+
+/// out[i] = a[i] where x[i] > 0, else a[i] s, in parallel chunks.
+fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
+    let mut out = vec![T::zero(); a.len()];
+    out.par_chunks_mut(TASK).zip(a.par_chunks(TASK).zip(x.par_chunks(TASK))).for_each(|(o, (a, x))| {
+        for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
+            *o = if x > T::zero() { a } else { a * s };
+        }
+    });
+    out
+}
+
+impl Kernel1 for Leaky {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        Ok((masked(x, x, T::from_f64(self.0)), shape.clone()))
+    }
+}
+
+impl Kernel2 for LeakyGrad {
+    fn run<T: Real>(&self, g: &[T], sg: &Shape, x: &[T], sx: &Shape) -> Result<(Vec<T>, Shape)> {
+        if sg != sx {
+            bail!("leaky relu backward: gradient {sg:?} for input {sx:?}");
+        }
+        Ok((masked(g, x, T::from_f64(self.0)), sg.clone()))
+    }
+}
+
+impl CustomOp1 for Leaky {
+    fn name(&self) -> &'static str {
+        "leaky_relu"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(g.contiguous()?.apply_op2_no_bwd(x, &LeakyGrad(self.0))?))
+    }
+}
+
+impl CustomOp2 for LeakyGrad {
+    fn name(&self) -> &'static str {
+        "leaky_relu_bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+}
+
+/// PReLU on (x, slope [1]); its backward gives dx and dslope = sum of dy x over x <= 0.
+struct Prelu;
+
+impl Kernel2 for Prelu {
+    fn run<T: Real>(&self, x: &[T], sx: &Shape, a: &[T], _sa: &Shape) -> Result<(Vec<T>, Shape)> {
+        match a {
+            &[a] => Ok((masked(x, x, a), sx.clone())),
+            _ => bail!("prelu: expected one slope, got {}", a.len()),
+        }
+    }
+}
+
+/// sum of g x over x <= 0, in f64, as a 1-element tensor.
+struct PreluSlopeGrad;
+
+impl Kernel2 for PreluSlopeGrad {
+    fn run<T: Real>(&self, g: &[T], _sg: &Shape, x: &[T], _sx: &Shape) -> Result<(Vec<T>, Shape)> {
+        let s: f64 = g
+            .par_chunks(TASK)
+            .zip(x.par_chunks(TASK))
+            .map(|(g, x)| g.iter().zip(x).filter(|(_, &x)| x <= T::zero()).map(|(&g, &x)| WithDType::to_f64(g * x)).sum::<f64>())
+            .sum();
+        Ok((vec![T::from_f64(s)], Shape::from(1)))
+    }
+}
+
+impl CustomOp2 for PreluSlopeGrad {
+    fn name(&self) -> &'static str {
+        "prelu_slope_bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+}
+
+impl CustomOp2 for Prelu {
+    fn name(&self) -> &'static str {
+        "prelu"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+    fn bwd(&self, x: &Tensor, a: &Tensor, _y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.contiguous()?;
+        let slope = a.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+        let dx = g.apply_op2_no_bwd(x, &LeakyGrad(slope[0]))?;
+        let da = g.apply_op2_no_bwd(x, &PreluSlopeGrad)?.reshape(a.shape())?;
+        Ok((Some(dx), Some(da)))
+    }
 }
 
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    x * positive(x)?
+    x.contiguous()?.apply_op1(Leaky(0.0))
 }
 
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
-    let m = positive(x)?;
-    // 1 where x > 0, `slope` elsewhere.
-    x * ((m * (1.0 - slope))? + slope)?
+    x.contiguous()?.apply_op1(Leaky(slope))
 }
 
 /// PReLU with one learnt slope (a 1-element tensor).
 pub fn prelu(x: &Tensor, slope: &Tensor) -> Result<Tensor> {
-    let m = positive(x)?;
-    let neg = (x * (1.0 - &m)?)?;
-    (x * m)? + neg.broadcast_mul(slope)?
+    x.contiguous()?.apply_op2(&slope.contiguous()?, Prelu)
 }
 
 #[cfg(test)]
@@ -60,5 +163,20 @@ mod tests {
         let x = (x * signs).unwrap();
         check(&[x.clone()], |t| leaky_relu(&t[0], 0.1), 20, 1e-6);
         check(&[x, Tensor::new(&[0.3f64], &Device::Cpu).unwrap()], |t| prelu(&t[0], &t[1]), 20, 1e-6);
+    }
+
+    /// Over several parallel chunks: values and the slope's gradient against direct sums.
+    #[test]
+    fn prelu_over_many_chunks_matches_a_direct_computation() {
+        let x = uniform(&[3 * TASK + 5], -1.0, 1.0, 5);
+        let a = Var::new(&[0.25f64], &Device::Cpu).unwrap();
+        let y = prelu(&x, a.as_tensor()).unwrap();
+        let xs: Vec<f64> = x.to_vec1().unwrap();
+        let ys: Vec<f64> = y.to_vec1().unwrap();
+        assert!(xs.iter().zip(&ys).all(|(&x, &y)| y == if x > 0.0 { x } else { 0.25 * x }));
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let want: f64 = xs.iter().filter(|&&x| x <= 0.0).sum();
+        let got = g.get(&a).unwrap().to_vec1::<f64>().unwrap()[0];
+        assert!((got - want).abs() < 1e-9 * want.abs(), "{got} vs {want}");
     }
 }

@@ -99,40 +99,48 @@ pub struct GatherMax {
 }
 
 impl GatherMax {
-    /// The winning neighbour of each output element (u32::MAX: a shadow row won) and the
-    /// maxima, rows in parallel.
-    fn argmax<T: Real>(&self, x: &[T], m: usize, c: usize) -> (Vec<u32>, Vec<T>) {
+    /// The maxima of each output element and, with `track`, its winning neighbour (u32::MAX:
+    /// a shadow row won; empty without `track`, which forward does not need), rows in parallel.
+    /// Written as selects, so that the channel loop vectorises.
+    fn reduce<T: Real>(&self, x: &[T], m: usize, c: usize, track: bool) -> (Vec<u32>, Vec<T>) {
         let n = self.idx.len() / self.k.max(1);
-        let mut arg = vec![u32::MAX; n * c];
+        let mut arg = vec![u32::MAX; if track { n * c } else { 0 }];
         let mut best = vec![T::zero(); n * c];
-        arg.par_chunks_mut(c.max(1)).zip(best.par_chunks_mut(c.max(1))).enumerate().for_each(|(i, (a, b))| {
-            let row = &self.idx[i * self.k..(i + 1) * self.k];
-            for (jj, &j) in row.iter().enumerate() {
-                let j = j as usize;
-                if j >= m {
-                    // The shadow's zero row.
-                    for (bv, av) in b.iter_mut().zip(a.iter_mut()) {
-                        if jj == 0 || T::zero() > *bv {
-                            *bv = T::zero();
-                            *av = u32::MAX;
-                        }
+        let rows = best.par_chunks_mut(c.max(1)).enumerate();
+        let each = |i: usize, b: &mut [T], mut a: Option<&mut [u32]>| {
+            for (jj, &j) in self.idx[i * self.k..(i + 1) * self.k].iter().enumerate() {
+                let (j, w) = (j as usize, j);
+                // The shadow's zero row.
+                let (xr, w) = if j >= m { (None, u32::MAX) } else { (Some(&x[j * c..(j + 1) * c]), w) };
+                if jj == 0 {
+                    match xr {
+                        Some(xr) => b.copy_from_slice(xr),
+                        None => b.fill(T::zero()),
+                    }
+                    if let Some(a) = a.as_deref_mut() {
+                        a.fill(w);
                     }
                     continue;
                 }
-                let xr = &x[j * c..(j + 1) * c];
-                if jj == 0 {
-                    b.copy_from_slice(xr);
-                    a.iter_mut().for_each(|v| *v = j as u32);
-                    continue;
-                }
-                for ((bv, av), &xv) in b.iter_mut().zip(a.iter_mut()).zip(xr) {
-                    if xv > *bv {
-                        *bv = xv;
-                        *av = j as u32;
+                match (xr, a.as_deref_mut()) {
+                    (Some(xr), None) => b.iter_mut().zip(xr).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv }),
+                    (None, None) => b.iter_mut().for_each(|bv| *bv = if T::zero() > *bv { T::zero() } else { *bv }),
+                    (xr, Some(a)) => {
+                        for (e, (bv, av)) in b.iter_mut().zip(a.iter_mut()).enumerate() {
+                            let xv = xr.map_or(T::zero(), |r| r[e]);
+                            let gt = xv > *bv;
+                            *bv = if gt { xv } else { *bv };
+                            *av = if gt { w } else { *av };
+                        }
                     }
                 }
             }
-        });
+        };
+        if track {
+            rows.zip(arg.par_chunks_mut(c.max(1))).for_each(|((i, b), a)| each(i, b, Some(a)));
+        } else {
+            rows.for_each(|(i, b)| each(i, b, None));
+        }
         (arg, best)
     }
 }
@@ -143,7 +151,7 @@ impl Kernel1 for GatherMax {
         if self.k == 0 || self.idx.len() % self.k != 0 {
             bail!("gather_max: {} indices are not a multiple of K = {}", self.idx.len(), self.k);
         }
-        let (_, out) = self.argmax(x, m, c);
+        let (_, out) = self.reduce(x, m, c, false);
         Ok((out, Shape::from((self.idx.len() / self.k, c))))
     }
 }
@@ -158,7 +166,7 @@ impl Kernel1 for GatherMaxBwd {
     fn run<T: Real>(&self, g: &[T], _shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (m, c) = rows_cols(self.x.shape(), "gather_max backward")?;
         let x: Vec<T> = self.x.flatten_all()?.to_vec1()?;
-        let (arg, _) = self.op.argmax(&x, m, c);
+        let (arg, _) = self.op.reduce(&x, m, c, true);
         let mut dx = vec![T::zero(); m * c];
         for (e, (&j, &gv)) in arg.iter().zip(g).enumerate() {
             if j != u32::MAX {
@@ -203,26 +211,59 @@ pub fn gather_max(x: &Tensor, idx: &Arc<Vec<u32>>, k: usize) -> Result<Tensor> {
 pub struct KpAggregate {
     pub idx: Arc<Vec<u32>>,
     pub k: usize,
-    /// The [N, K, M] influences; most are 0 (a neighbour is near few kernel points).
+    /// The [N, K, M] influences, a query's row at a time; most are 0 (a neighbour is near few
+    /// kernel points).
     pub infl: Arc<dyn Influences>,
     pub m: usize,
 }
 
-/// Where a [`KpAggregate`] gets its influences: a source that computes them can be asked
-/// again in backward instead of keeping N K M floats alive in the graph.
+/// Where a [`KpAggregate`] gets its influences: a source that computes them, a query at a
+/// time, instead of N K M floats held in memory (in forward, and again in backward).
 pub trait Influences: Send + Sync {
-    fn get(&self) -> std::borrow::Cow<'_, [f32]>;
+    /// Fills h [K M] with the influences of query i's neighbours.
+    fn row(&self, i: usize, h: &mut [f32]);
 }
 
 impl Influences for Vec<f32> {
-    fn get(&self) -> std::borrow::Cow<'_, [f32]> {
-        std::borrow::Cow::Borrowed(self)
+    fn row(&self, i: usize, h: &mut [f32]) {
+        h.copy_from_slice(&self[i * h.len()..(i + 1) * h.len()]);
     }
 }
+
+/// Query ranges of the backward pass, each scattering into a buffer of its own: a fixed
+/// count, so that the sums, and hence the gradients, do not depend on the thread count.
+const BWD_PARTS: usize = 4;
 
 struct KpAggregateBwd {
     op: KpAggregate,
     rows: usize,
+}
+
+impl KpAggregate {
+    /// Calls f(j, mi, h, s) for every non-zero influence h of query i's neighbour j (support
+    /// row s < rows) on kernel point mi, in (j, mi) order; `h` is scratch of K M.
+    fn each<T: Real>(&self, i: usize, rows: usize, h: &mut [f32], mut f: impl FnMut(usize, T, usize)) {
+        let (k, m) = (self.k, self.m);
+        self.infl.row(i, h);
+        for j in 0..k {
+            let s = self.idx[i * k + j] as usize;
+            if s >= rows {
+                continue;
+            }
+            for (mi, &hv) in h[j * m..(j + 1) * m].iter().enumerate() {
+                if hv != 0.0 {
+                    f(mi, T::from_f64(hv as f64), s);
+                }
+            }
+        }
+    }
+
+    fn check(&self, n: usize) -> Result<()> {
+        if self.k == 0 || self.idx.len() != n * self.k {
+            bail!("kp_aggregate: {} indices for {n} queries of {} neighbours", self.idx.len(), self.k);
+        }
+        Ok(())
+    }
 }
 
 impl Kernel1 for KpAggregate {
@@ -230,28 +271,18 @@ impl Kernel1 for KpAggregate {
         let (rows, c) = rows_cols(shape, "kp_aggregate")?;
         let (k, m) = (self.k, self.m);
         let n = self.idx.len() / k.max(1);
-        let infl = self.infl.get();
-        if infl.len() != n * k * m {
-            bail!("kp_aggregate: {} influences for {n} x {k} x {m}", infl.len());
-        }
+        self.check(n)?;
         let mut out = vec![T::zero(); n * m * c];
-        out.par_chunks_mut((m * c).max(1)).enumerate().for_each(|(i, o)| {
-            for j in 0..k {
-                let s = self.idx[i * k + j] as usize;
-                if s >= rows {
-                    continue;
-                }
-                let xs = &x[s * c..(s + 1) * c];
-                for (mi, &h) in infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
-                    if h != 0.0 {
-                        let h = T::from_f64(h as f64);
-                        for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(xs) {
-                            *oc += h * xv;
-                        }
+        out.par_chunks_mut((m * c).max(1)).enumerate().for_each_init(
+            || vec![0f32; k * m],
+            |h, (i, o)| {
+                self.each(i, rows, h, |mi, h: T, s| {
+                    for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
+                        *oc += h * xv;
                     }
-                }
-            }
-        });
+                })
+            },
+        );
         Ok((out, Shape::from((n, m * c))))
     }
 }
@@ -260,30 +291,33 @@ impl Kernel1 for KpAggregateBwd {
     fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (n, mc) = rows_cols(shape, "kp_aggregate backward")?;
         let (k, m) = (self.op.k, self.op.m);
-        let c = mc / m;
-        let infl = self.op.infl.get();
-        if infl.len() != n * k * m {
-            bail!("kp_aggregate backward: {} influences for {n} x {k} x {m}", infl.len());
-        }
-        let mut dx = vec![T::zero(); self.rows * c];
-        for i in 0..n {
-            let gi = &g[i * mc..(i + 1) * mc];
-            for j in 0..k {
-                let s = self.op.idx[i * k + j] as usize;
-                if s >= self.rows {
-                    continue;
-                }
-                let d = &mut dx[s * c..(s + 1) * c];
-                for (mi, &h) in infl[(i * k + j) * m..(i * k + j + 1) * m].iter().enumerate() {
-                    if h != 0.0 {
-                        let h = T::from_f64(h as f64);
-                        for (dv, &gv) in d.iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
+        let c = mc / m.max(1);
+        self.op.check(n)?;
+        let per = n.div_ceil(BWD_PARTS).max(1);
+        let parts: Vec<Vec<T>> = (0..BWD_PARTS)
+            .into_par_iter()
+            .map(|p| {
+                let mut dx = vec![T::zero(); self.rows * c];
+                let mut h = vec![0f32; k * m];
+                for i in (p * per).min(n)..((p + 1) * per).min(n) {
+                    let gi = &g[i * mc..(i + 1) * mc];
+                    self.op.each(i, self.rows, &mut h, |mi, h: T, s| {
+                        for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
                             *dv += h * gv;
                         }
-                    }
+                    });
+                }
+                dx
+            })
+            .collect();
+        let mut dx = vec![T::zero(); self.rows * c];
+        dx.par_chunks_mut(1 << 14).enumerate().for_each(|(t, d)| {
+            for part in &parts {
+                for (dv, &pv) in d.iter_mut().zip(&part[t << 14..]) {
+                    *dv += pv;
                 }
             }
-        }
+        });
         Ok((dx, Shape::from((self.rows, c))))
     }
 }

@@ -55,45 +55,49 @@ fn channel_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
     f: impl Fn(usize) -> F + Sync,
 ) -> Vec<[f64; 2]> {
     let (slab, per) = (d.c * d.i, d.slabs());
-    let parts: Vec<Vec<[f64; 2]>> = u
+    let parts: Vec<[Vec<f64>; 2]> = u
         .par_chunks(slab * per)
         .zip(v.par_chunks(slab * per))
         .enumerate()
         .map(|(task, (ut, vt))| {
-            let mut acc = vec![[0f64; 2]; d.g * d.c];
+            let mut acc = [vec![0f64; d.g * d.c], vec![0f64; d.g * d.c]];
+            // The per-channel functions, looked up once per task rather than per value.
+            let fs: Vec<F> = (0..d.g * d.c).map(&f).collect();
             for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
                 let gc0 = (task * per + j) / d.o * d.c;
-                let acc = &mut acc[gc0..gc0 + d.c];
+                let [a0, a1] = &mut acc;
+                let (a0, a1, fs) = (&mut a0[gc0..gc0 + d.c], &mut a1[gc0..gc0 + d.c], &fs[gc0..gc0 + d.c]);
                 if d.i == 1 {
-                    for (c, (a, (&x, &y))) in acc.iter_mut().zip(us.iter().zip(vs)).enumerate() {
-                        let r = f(gc0 + c)(x, y);
-                        a[0] += r[0];
-                        a[1] += r[1];
+                    // A row of C values: channels side by side, so the loop runs across them.
+                    for ((a0, a1), (fc, (&x, &y))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(us.iter().zip(vs))) {
+                        let r = fc(x, y);
+                        *a0 += r[0];
+                        *a1 += r[1];
                     }
                     continue;
                 }
-                for (c, (a, (up, vp))) in acc.iter_mut().zip(us.chunks_exact(d.i).zip(vs.chunks_exact(d.i))).enumerate()
-                {
-                    let r = plane_sums(up, vp, f(gc0 + c));
-                    a[0] += r[0];
-                    a[1] += r[1];
+                let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
+                for ((a0, a1), (fc, (up, vp))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(planes)) {
+                    let r = plane_sums(up, vp, fc);
+                    *a0 += r[0];
+                    *a1 += r[1];
                 }
             }
             acc
         })
         .collect();
     let mut total = vec![[0f64; 2]; d.g * d.c];
-    for part in &parts {
-        for (t, p) in total.iter_mut().zip(part) {
-            t[0] += p[0];
-            t[1] += p[1];
+    for [p0, p1] in &parts {
+        for (t, (a, b)) in total.iter_mut().zip(p0.iter().zip(p1)) {
+            t[0] += a;
+            t[1] += b;
         }
     }
     total
 }
 
 /// The sums of f over one plane, in 8 independent lanes so that the loop vectorises.
-fn plane_sums<T: Real>(u: &[T], v: &[T], f: impl Fn(T, T) -> [f64; 2]) -> [f64; 2] {
+fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64; 2] {
     let mut lanes = [[0f64; 8]; 2];
     let (uc, vc) = (u.chunks_exact(8), v.chunks_exact(8));
     let (ur, vr) = (uc.remainder(), vc.remainder());
@@ -115,7 +119,8 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: impl Fn(T, T) -> [f64; 2]) -> [f64; 
 
 /// out = k0 u + k1 v + k2, with the coefficients k of the value's (g, c).
 fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> {
-    let k: Vec<[T; 3]> = k.iter().map(|k| k.map(T::from_f64)).collect();
+    // One array per coefficient, so that a row of channels is a vector operation.
+    let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
     let (slab, per) = (d.c * d.i, d.slabs());
     let mut out = vec![T::zero(); d.len()];
     out.par_chunks_mut(slab * per).zip(u.par_chunks(slab * per)).zip(v.par_chunks(slab * per)).enumerate().for_each(
@@ -123,10 +128,18 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> 
             let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
             for (j, ((os, us), vs)) in slabs.enumerate() {
                 let gc0 = (task * per + j) / d.o * d.c;
+                let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
+                if d.i == 1 {
+                    let vals = os.iter_mut().zip(us.iter().zip(vs));
+                    for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                        *o = k0 * a + k1 * b + k2;
+                    }
+                    continue;
+                }
                 let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
-                for (((op, up), vp), k) in planes.zip(&k[gc0..gc0 + d.c]) {
+                for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
                     for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                        *o = k[0] * a + k[1] * b + k[2];
+                        *o = k0 * a + k1 * b + k2;
                     }
                 }
             }
