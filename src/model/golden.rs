@@ -78,7 +78,7 @@ fn to_err(path: &Path) -> impl Fn(candle_core::Error) -> Error + '_ {
 pub fn run_case(weights: &Path, io: &TensorFile, io_path: &Path, bn: BnMode) -> Result<BTreeMap<String, Tensor>> {
     let batch: NetBatch = from_golden(io, io)?;
     let params = Params::from_file(weights)?;
-    let net = PointMbf::new(&NetConfig::default(), &params.var_builder(DType::F32)).map_err(to_err(weights))?;
+    let net = PointMbf::new(&NetConfig::default(), &params.frozen_builder(DType::F32)).map_err(to_err(weights))?;
     let ctx = Ctx::recording(bn);
     net.forward(&batch, &ctx).map_err(to_err(io_path))?;
     Ok(ctx.recorded())

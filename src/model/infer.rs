@@ -39,7 +39,7 @@ impl Extractor {
             None => Params::seeded(seed),
         };
         let what = checkpoint.map(|p| p.display().to_string()).unwrap_or_else(|| "seeded init".into());
-        let net = PointMbf::new(cfg, &params.var_builder(DType::F32))
+        let net = PointMbf::new(cfg, &params.frozen_builder(DType::F32))
             .map_err(|e| Error::Invalid(format!("{what}: cannot build the network: {e}")))?;
         Ok(Extractor { net, bn })
     }
@@ -111,12 +111,16 @@ pub fn bench_features(runs: usize) -> Result<String> {
         out.push('\n');
     }
     // Where the full model's time goes: from one named intermediate to the next.
-    let net = PointMbf::new(&NetConfig::default(), &Params::seeded(1).var_builder(DType::F32))
+    let net = PointMbf::new(&NetConfig::default(), &Params::seeded(1).frozen_builder(DType::F32))
         .map_err(|e| Error::Invalid(e.to_string()))?;
     let batch = NetBatch::from_frames(&[&frames[0], &frames[1]])?;
-    let ctx = Ctx::inference(BnMode::Eval).profiled();
-    net.forward(&batch, &ctx).map_err(|e| Error::Invalid(e.to_string()))?;
-    let mut stages = ctx.stages();
+    // The second of two passes, so that first-touch costs do not count.
+    let mut stages = Vec::new();
+    for _ in 0..2 {
+        let ctx = Ctx::inference(BnMode::Eval).profiled();
+        net.forward(&batch, &ctx).map_err(|e| Error::Invalid(e.to_string()))?;
+        stages = ctx.stages();
+    }
     stages.sort_by(|a, b| b.1.total_cmp(&a.1));
     out.push_str("  full model, slowest steps (ms until each named intermediate):");
     for (name, ms, _) in stages.iter().take(12) {

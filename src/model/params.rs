@@ -43,8 +43,16 @@ impl Params {
         Arc::new(Params { vars: Mutex::new(BTreeMap::new()), source: Source::Seeded(seed) })
     }
 
+    /// A builder of trainable tensors: each is a variable, so ops on them build the graph.
     pub fn var_builder(self: &Arc<Params>, dtype: DType) -> VarBuilder<'static> {
-        VarBuilder::from_backend(Box::new(Backend(self.clone())), dtype, Device::Cpu)
+        VarBuilder::from_backend(Box::new(Backend { params: self.clone(), frozen: false }), dtype, Device::Cpu)
+    }
+
+    /// A builder for inference: the same tensors, detached, so that no op records a graph and
+    /// each intermediate is freed as soon as the forward moves past it (with variables, the
+    /// whole forward stays alive until its output is dropped).
+    pub fn frozen_builder(self: &Arc<Params>, dtype: DType) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(Backend { params: self.clone(), frozen: true }), dtype, Device::Cpu)
     }
 
     /// Every tensor the model holds, by name (sorted).
@@ -87,26 +95,38 @@ impl Params {
     }
 }
 
-struct Backend(Arc<Params>);
+struct Backend {
+    params: Arc<Params>,
+    frozen: bool,
+}
+
+impl Backend {
+    fn out(&self, v: &Var) -> Tensor {
+        match self.frozen {
+            true => v.as_tensor().detach(),
+            false => v.as_tensor().clone(),
+        }
+    }
+}
 
 impl candle_nn::var_builder::SimpleBackend for Backend {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, _dev: &Device) -> Result<Tensor> {
-        if let Some(v) = self.0.var(name) {
+        if let Some(v) = self.params.var(name) {
             if v.shape() != &s {
                 candle_core::bail!("tensor `{name}` is {:?}, asked for {:?}", v.dims(), s.dims());
             }
-            return Ok(v.as_tensor().clone());
+            return Ok(self.out(&v));
         }
-        let t = self.0.create(&s, name, &h, dtype)?;
+        let t = self.params.create(&s, name, &h, dtype)?;
         let v = Var::from_tensor(&t)?;
-        let out = v.as_tensor().clone();
-        self.0.vars.lock().expect("params lock").insert(name.to_string(), v);
+        let out = self.out(&v);
+        self.params.vars.lock().expect("params lock").insert(name.to_string(), v);
         Ok(out)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> Result<Tensor> {
-        match (&self.0.source, self.0.var(name)) {
-            (_, Some(v)) => Ok(v.as_tensor().clone()),
+        match (&self.params.source, self.params.var(name)) {
+            (_, Some(v)) => Ok(self.out(&v)),
             (Source::Tensors(ts), None) => ts
                 .get(name)
                 .ok_or_else(|| candle_core::Error::CannotFindTensor { path: name.to_string() })?
@@ -116,7 +136,7 @@ impl candle_nn::var_builder::SimpleBackend for Backend {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.0.var(name).is_some() || matches!(&self.0.source, Source::Tensors(ts) if ts.contains_key(name))
+        self.params.var(name).is_some() || matches!(&self.params.source, Source::Tensors(ts) if ts.contains_key(name))
     }
 }
 
@@ -144,4 +164,26 @@ fn kernel_disposition(m: usize, radius: f64, rng: &mut Rng) -> Result<Vec<f64>> 
         *v = (*v + 0.01 * rng.normal()) * radius;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Frozen tensors are the trainable ones' values, and ops on them record no graph (so an
+    /// inference forward frees each intermediate as it goes); trainable ones do record.
+    #[test]
+    fn frozen_builder_gives_the_same_values_without_a_graph() {
+        let params = Params::seeded(5);
+        let shape = (3, 4);
+        let hint = Init::Uniform { lo: -1.0, up: 1.0 };
+        let w = params.var_builder(DType::F32).get_with_hints(shape, "a.weight", hint).unwrap();
+        let f = params.frozen_builder(DType::F32).get_with_hints(shape, "a.weight", hint).unwrap();
+        assert_eq!(w.to_vec2::<f32>().unwrap(), f.to_vec2::<f32>().unwrap());
+        assert!((&w * 2.0).unwrap().track_op());
+        assert!(!(&f * 2.0).unwrap().track_op());
+        // A tensor asked for first through the frozen builder is still registered for training.
+        params.frozen_builder(DType::F32).get_with_hints(2, "b.bias", hint).unwrap();
+        assert!(params.var("b.bias").is_some());
+    }
 }

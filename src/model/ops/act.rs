@@ -21,8 +21,10 @@ struct LeakyGrad(f64);
 fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
     let mut out = vec![T::zero(); a.len()];
     out.par_chunks_mut(TASK).zip(a.par_chunks(TASK).zip(x.par_chunks(TASK))).for_each(|(o, (a, x))| {
+        // Both products, then a select: branch-free, so the loop vectorises.
         for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
-            *o = if x > T::zero() { a } else { a * s };
+            let neg = a * s;
+            *o = if x > T::zero() { a } else { neg };
         }
     });
     out
@@ -84,7 +86,9 @@ impl Kernel2 for PreluSlopeGrad {
         let s: f64 = g
             .par_chunks(TASK)
             .zip(x.par_chunks(TASK))
-            .map(|(g, x)| g.iter().zip(x).filter(|(_, &x)| x <= T::zero()).map(|(&g, &x)| WithDType::to_f64(g * x)).sum::<f64>())
+            .map(|(g, x)| {
+                g.iter().zip(x).filter(|(_, &x)| x <= T::zero()).map(|(&g, &x)| WithDType::to_f64(g * x)).sum::<f64>()
+            })
             .sum();
         Ok((vec![T::from_f64(s)], Shape::from(1)))
     }

@@ -123,7 +123,9 @@ impl GatherMax {
                     continue;
                 }
                 match (xr, a.as_deref_mut()) {
-                    (Some(xr), None) => b.iter_mut().zip(xr).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv }),
+                    (Some(xr), None) => {
+                        b.iter_mut().zip(xr).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv })
+                    }
                     (None, None) => b.iter_mut().for_each(|bv| *bv = if T::zero() > *bv { T::zero() } else { *bv }),
                     (xr, Some(a)) => {
                         for (e, (bv, av)) in b.iter_mut().zip(a.iter_mut()).enumerate() {
