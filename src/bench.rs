@@ -19,12 +19,12 @@ pub enum Which {
     /// Heap and peak RSS of a cold prepare (ingest, pairs, prepare) at ScanNet scale (`--frames`,
     /// e.g. 2500000, tiny raw `.sens` frames).
     PrepareMemory,
-    /// One training step, batch 2 pairs of 128x128 views (8 does not fit 24 GiB), forward and
-    /// backward, with the heap per network stage.
+    /// One training step on `--batch` pairs (default 2) of 128x128 views, forward and backward,
+    /// with the heap per network stage.
     Train,
 }
 
-pub fn run(which: Which, frames: usize) -> Result<String> {
+pub fn run(which: Which, frames: usize, batch: usize) -> Result<String> {
     match which {
         Which::Ingest => bench_ingest(frames),
         Which::Prepare => bench_prepare(frames),
@@ -35,7 +35,7 @@ pub fn run(which: Which, frames: usize) -> Result<String> {
             crate::register::correspondences::bench_correspondences(16384)
         )),
         Which::Features => crate::model::infer::bench_features(frames.clamp(1, 20)),
-        Which::Train => crate::train::bench_step(2, frames.clamp(1, 5)),
+        Which::Train => crate::train::bench_step(batch.max(1), frames.clamp(1, 5)),
     }
 }
 

@@ -237,6 +237,9 @@ enum Cmd {
         which: mbf_pipe::bench::Which,
         #[arg(long, default_value_t = 120)]
         frames: usize,
+        /// Pairs per step (`bench train`).
+        #[arg(long, default_value_t = 2)]
+        batch: usize,
     },
 }
 
@@ -397,7 +400,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Run { config } => mbf_pipe::pipeline::run_config(&config)?,
         Cmd::Demo { out, seed } => mbf_pipe::pipeline::demo(&out, seed)?,
-        Cmd::Bench { which, frames } => println!("{}", mbf_pipe::bench::run(which, frames)?),
+        Cmd::Bench { which, frames, batch } => println!("{}", mbf_pipe::bench::run(which, frames, batch)?),
     }
     Ok(())
 }

@@ -122,19 +122,20 @@ impl GatherMax {
                     }
                     continue;
                 }
+                let step = |bv: &mut T, xv: T| {
+                    let gt = xv > *bv;
+                    *bv = if gt { xv } else { *bv };
+                    gt
+                };
                 match (xr, a.as_deref_mut()) {
-                    (Some(xr), None) => {
-                        b.iter_mut().zip(xr).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv })
-                    }
-                    (None, None) => b.iter_mut().for_each(|bv| *bv = if T::zero() > *bv { T::zero() } else { *bv }),
-                    (xr, Some(a)) => {
-                        for (e, (bv, av)) in b.iter_mut().zip(a.iter_mut()).enumerate() {
-                            let xv = xr.map_or(T::zero(), |r| r[e]);
-                            let gt = xv > *bv;
-                            *bv = if gt { xv } else { *bv };
-                            *av = if gt { w } else { *av };
-                        }
-                    }
+                    (Some(xr), None) => b.iter_mut().zip(xr).for_each(|(bv, &xv)| _ = step(bv, xv)),
+                    (None, None) => b.iter_mut().for_each(|bv| _ = step(bv, T::zero())),
+                    (Some(xr), Some(a)) => b.iter_mut().zip(a.iter_mut()).zip(xr).for_each(|((bv, av), &xv)| {
+                        *av = if step(bv, xv) { w } else { *av };
+                    }),
+                    (None, Some(a)) => b.iter_mut().zip(a.iter_mut()).for_each(|(bv, av)| {
+                        *av = if step(bv, T::zero()) { w } else { *av };
+                    }),
                 }
             }
         };
@@ -170,9 +171,11 @@ impl Kernel1 for GatherMaxBwd {
         let x: Vec<T> = self.x.flatten_all()?.to_vec1()?;
         let (arg, _) = self.op.reduce(&x, m, c, true);
         let mut dx = vec![T::zero(); m * c];
-        for (e, (&j, &gv)) in arg.iter().zip(g).enumerate() {
-            if j != u32::MAX {
-                dx[j as usize * c + e % c] += gv;
+        for (ra, rg) in arg.chunks_exact(c.max(1)).zip(g.chunks_exact(c.max(1))) {
+            for (ch, (&j, &gv)) in ra.iter().zip(rg).enumerate() {
+                if j != u32::MAX {
+                    dx[j as usize * c + ch] += gv;
+                }
             }
         }
         Ok((dx, Shape::from((m, c))))
