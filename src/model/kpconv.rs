@@ -115,8 +115,9 @@ struct Geometry {
 
 impl Geometry {
     fn new(queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table, kernel: &[[f32; 3]], extent: f32) -> Self {
+        // KpConv::new reads M = 15 kernel points; the lanes hold up to 16.
+        assert!((1..=16).contains(&kernel.len()), "a KPConv kernel of {} points", kernel.len());
         let mut axes = [[0f32; 16]; 3];
-        // KpConv::new reads M = 15 kernel points.
         for (mi, p) in kernel.iter().enumerate() {
             for (a, &v) in axes.iter_mut().zip(p) {
                 a[mi] = v;
@@ -233,4 +234,44 @@ impl Resnetb {
 pub fn nearest_upsample(x: &Tensor, fine: &Level) -> Result<Tensor> {
     let up = fine.up.as_ref().ok_or_else(|| candle_core::Error::Msg("level has no up-sampling table".into()))?;
     gather_rows(x, up)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The padded lanes against the influence formula point by point, with a shadow neighbour
+    /// (index = support count) that has none.
+    #[test]
+    fn influences_match_the_linear_formula_and_the_shadow_has_none() {
+        let mut rng = crate::rng::Rng::new(3);
+        let mut pt = |s: f64| [0, 1, 2].map(|_| rng.range(-s, s) as f32);
+        // Within about one extent of each other, so that many influences are above 0.
+        let kernel: Vec<[f32; 3]> = (0..15).map(|_| pt(0.03)).collect();
+        let queries: Vec<[f32; 3]> = (0..4).map(|_| pt(0.02)).collect();
+        let supports: Vec<[f32; 3]> = (0..6).map(|_| pt(0.03)).collect();
+        let (k, extent) = (3, 0.05f32);
+        let idx = vec![0, 5, 6, 1, 2, 3, 6, 4, 0, 2, 2, 5];
+        let t = Table { idx: Arc::new(idx.clone()), width: k };
+        let g = Geometry::new(&queries, &supports, &t, &kernel, extent);
+        let mut h = vec![f32::NAN; k * 15];
+        let mut nonzero = 0;
+        for (i, q) in queries.iter().enumerate() {
+            g.row(i, &mut h);
+            for j in 0..k {
+                for (mi, kp) in kernel.iter().enumerate() {
+                    let want = match supports.get(idx[i * k + j] as usize) {
+                        Some(s) => {
+                            let e = [0, 1, 2].map(|a| s[a] - q[a] - kp[a]);
+                            (1.0 - (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() / extent).max(0.0)
+                        }
+                        None => 0.0,
+                    };
+                    assert_eq!(h[j * 15 + mi].to_bits(), want.to_bits(), "query {i} neighbour {j} kernel point {mi}");
+                    nonzero += usize::from(want > 0.0);
+                }
+            }
+        }
+        assert!(nonzero > 0, "no influence above 0: the test checks nothing but zeros");
+    }
 }

@@ -83,13 +83,15 @@ struct PreluSlopeGrad;
 
 impl Kernel2 for PreluSlopeGrad {
     fn run<T: Real>(&self, g: &[T], _sg: &Shape, x: &[T], _sx: &Shape) -> Result<(Vec<T>, Shape)> {
-        let s: f64 = g
+        // Chunk sums added in chunk order, so that the result does not depend on the threads.
+        let parts: Vec<f64> = g
             .par_chunks(TASK)
             .zip(x.par_chunks(TASK))
             .map(|(g, x)| {
                 g.iter().zip(x).filter(|(_, &x)| x <= T::zero()).map(|(&g, &x)| WithDType::to_f64(g * x)).sum::<f64>()
             })
-            .sum();
+            .collect();
+        let s: f64 = parts.iter().sum();
         Ok((vec![T::from_f64(s)], Shape::from(1)))
     }
 }
@@ -153,6 +155,8 @@ mod tests {
             let g = y.sum_all().unwrap().backward().unwrap();
             assert_eq!(g.get(&x).unwrap().to_vec1::<f64>().unwrap(), grad);
         }
+        // relu keeps -0 for a negative input, as x * mask did.
+        assert!(relu(x.as_tensor()).unwrap().to_vec1::<f64>().unwrap()[0].is_sign_negative());
         // d prelu / d slope = sum of the negative inputs.
         let g = prelu(x.as_tensor(), a.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
         assert_eq!(g.get(&a).unwrap().to_vec1::<f64>().unwrap(), vec![-2.0]);

@@ -229,8 +229,11 @@ pub trait Influences: Send + Sync {
     fn row(&self, i: usize, h: &mut [f32]);
 }
 
+/// A stored [N, K, M] buffer, for tests.
+#[cfg(test)]
 impl Influences for Vec<f32> {
     fn row(&self, i: usize, h: &mut [f32]) {
+        assert_eq!(self.len() % h.len().max(1), 0, "influences of {} values for rows of {}", self.len(), h.len());
         h.copy_from_slice(&self[i * h.len()..(i + 1) * h.len()]);
     }
 }
@@ -245,8 +248,8 @@ struct KpAggregateBwd {
 }
 
 impl KpAggregate {
-    /// Calls f(j, mi, h, s) for every non-zero influence h of query i's neighbour j (support
-    /// row s < rows) on kernel point mi, in (j, mi) order; `h` is scratch of K M.
+    /// Calls f(mi, h, s) for every non-zero influence h of one of query i's neighbours (support
+    /// row s < rows) on kernel point mi, in (neighbour, mi) order; `h` is scratch of K M.
     fn each<T: Real>(&self, i: usize, rows: usize, h: &mut [f32], mut f: impl FnMut(usize, T, usize)) {
         let (k, m) = (self.k, self.m);
         self.infl.row(i, h);
@@ -315,9 +318,12 @@ impl Kernel1 for KpAggregateBwd {
                 dx
             })
             .collect();
-        let mut dx = vec![T::zero(); self.rows * c];
+        // Summed into the first range's buffer, the others in range order.
+        let mut parts = parts.into_iter();
+        let mut dx = parts.next().unwrap_or_default();
+        let rest: Vec<Vec<T>> = parts.collect();
         dx.par_chunks_mut(1 << 14).enumerate().for_each(|(t, d)| {
-            for part in &parts {
+            for part in &rest {
                 for (dv, &pv) in d.iter_mut().zip(&part[t << 14..]) {
                     *dv += pv;
                 }
@@ -353,6 +359,7 @@ impl CustomOp1 for KpAggregate {
 mod tests {
     use super::*;
     use crate::model::ops::gradcheck::{check, uniform};
+    use candle_core::Var;
 
     fn idx(v: &[u32]) -> Arc<Vec<u32>> {
         Arc::new(v.to_vec())
@@ -404,5 +411,50 @@ mod tests {
             }
         }
         check(&[x], |t| t[0].apply_op1(op.clone()), 8, 1e-6);
+    }
+
+    /// Enough queries that every backward range holds many and the final sum spans several
+    /// chunks: the gradient against one sequential scatter of the same products.
+    #[test]
+    fn kp_aggregate_backward_over_ranges_matches_a_sequential_scatter() {
+        let (n, k, m, c, rows) = (40usize, 5usize, 3usize, 700usize, 30usize);
+        let mut rng = crate::rng::Rng::new(9);
+        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
+        let infl: Vec<f32> =
+            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl.clone()), m };
+        let x = Var::from_tensor(&uniform(&[rows, c], -1.0, 1.0, 10)).unwrap();
+        let g = uniform(&[n, m * c], -1.0, 1.0, 11);
+        let y = x.as_tensor().apply_op1(op).unwrap();
+        let dx: Vec<f64> = (y * &g)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+            .get(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let gv: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+        let mut want = vec![0f64; rows * c];
+        for i in 0..n {
+            for j in 0..k {
+                let s = ids[i * k + j] as usize;
+                for mi in 0..m {
+                    let h = infl[(i * k + j) * m + mi] as f64;
+                    if s < rows && h != 0.0 {
+                        for ch in 0..c {
+                            want[s * c + ch] += h * gv[i * m * c + mi * c + ch];
+                        }
+                    }
+                }
+            }
+        }
+        assert!(rows * c > 1 << 14 && n > 4 * BWD_PARTS);
+        let err = dx.iter().zip(&want).fold(0f64, |e, (a, b)| e.max((a - b).abs()));
+        assert!(err < 1e-12, "max abs difference {err:e}");
     }
 }
