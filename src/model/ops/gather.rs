@@ -107,16 +107,16 @@ impl GatherMax {
         let mut arg = vec![u32::MAX; if track { n * c } else { 0 }];
         let mut best = vec![T::zero(); n * c];
         let rows = best.par_chunks_mut(c.max(1)).enumerate();
+        // The shadow neighbour reads this zero row.
+        let zeros = vec![T::zero(); c];
         let each = |i: usize, b: &mut [T], mut a: Option<&mut [u32]>| {
             for (jj, &j) in self.idx[i * self.k..(i + 1) * self.k].iter().enumerate() {
-                let (j, w) = (j as usize, j);
-                // The shadow's zero row.
-                let (xr, w) = if j >= m { (None, u32::MAX) } else { (Some(&x[j * c..(j + 1) * c]), w) };
+                let (xr, w) = match j as usize {
+                    j if j < m => (&x[j * c..(j + 1) * c], j as u32),
+                    _ => (&zeros[..], u32::MAX),
+                };
                 if jj == 0 {
-                    match xr {
-                        Some(xr) => b.copy_from_slice(xr),
-                        None => b.fill(T::zero()),
-                    }
+                    b.copy_from_slice(xr);
                     if let Some(a) = a.as_deref_mut() {
                         a.fill(w);
                     }
@@ -127,14 +127,10 @@ impl GatherMax {
                     *bv = if gt { xv } else { *bv };
                     gt
                 };
-                match (xr, a.as_deref_mut()) {
-                    (Some(xr), None) => b.iter_mut().zip(xr).for_each(|(bv, &xv)| _ = step(bv, xv)),
-                    (None, None) => b.iter_mut().for_each(|bv| _ = step(bv, T::zero())),
-                    (Some(xr), Some(a)) => b.iter_mut().zip(a.iter_mut()).zip(xr).for_each(|((bv, av), &xv)| {
+                match a.as_deref_mut() {
+                    None => b.iter_mut().zip(xr).for_each(|(bv, &xv)| _ = step(bv, xv)),
+                    Some(a) => b.iter_mut().zip(a.iter_mut()).zip(xr).for_each(|((bv, av), &xv)| {
                         *av = if step(bv, xv) { w } else { *av };
-                    }),
-                    (None, Some(a)) => b.iter_mut().zip(a.iter_mut()).for_each(|(bv, av)| {
-                        *av = if step(bv, T::zero()) { w } else { *av };
                     }),
                 }
             }
@@ -319,12 +315,13 @@ impl Kernel1 for KpAggregateBwd {
             })
             .collect();
         // Summed into the first range's buffer, the others in range order.
-        let mut parts = parts.into_iter();
-        let mut dx = parts.next().unwrap_or_default();
-        let rest: Vec<Vec<T>> = parts.collect();
-        dx.par_chunks_mut(1 << 14).enumerate().for_each(|(t, d)| {
+        let mut parts = parts;
+        let rest = parts.split_off(1);
+        let mut dx = parts.pop().expect("BWD_PARTS >= 1");
+        const CHUNK: usize = 1 << 14;
+        dx.par_chunks_mut(CHUNK).enumerate().for_each(|(t, d)| {
             for part in &rest {
-                for (dv, &pv) in d.iter_mut().zip(&part[t << 14..]) {
+                for (dv, &pv) in d.iter_mut().zip(&part[t * CHUNK..]) {
                     *dv += pv;
                 }
             }
