@@ -4,9 +4,10 @@
 use crate::error::{Error, Result};
 use arrow::array::RecordBatchReader;
 use arrow::array::{
-    Array, ArrayRef, AsArray, Float32Array, Float64Array, Int32Array, Int64Array, ListBuilder, PrimitiveBuilder,
+    Array, ArrayRef, AsArray, Float32Array, Float64Array, Int32Array, Int64Array, ListArray, PrimitiveArray,
     StringArray,
 };
+use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{ArrowPrimitiveType, Float32Type, Float64Type, Int32Type, UInt8Type};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
@@ -59,12 +60,17 @@ impl TableBuilder {
         name: &str,
         v: impl IntoIterator<Item = L>,
     ) -> Self {
-        let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
-        for row in v {
-            b.values().append_slice(row.as_ref());
-            b.append(true);
+        // Values copied once into an exactly sized buffer: a shard row holds millions, and
+        // a growing builder re-copied them and faulted in fresh pages at every doubling.
+        let rows: Vec<L> = v.into_iter().collect();
+        let mut values = Vec::with_capacity(rows.iter().map(|r| r.as_ref().len()).sum());
+        for r in &rows {
+            values.extend_from_slice(r.as_ref());
         }
-        self.push(name, false, Arc::new(b.finish()))
+        let offsets = OffsetBuffer::from_lengths(rows.iter().map(|r| r.as_ref().len()));
+        let item = Arc::new(Field::new_list_field(T::DATA_TYPE, true));
+        let values = Arc::new(PrimitiveArray::<T>::new(values.into(), None));
+        self.push(name, false, Arc::new(ListArray::new(item, offsets, values, None)))
     }
     pub fn list_f64<L: AsRef<[f64]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
         self.list::<Float64Type, L>(name, v)
