@@ -456,32 +456,31 @@ const MARGIN: f32 = 1e-3;
 /// For each query: the untruncated count within r and the first `keep` supports by
 /// (distance, index), padded with the shadow.
 fn search(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, keep: usize) -> (Vec<i32>, Vec<u32>) {
+    if keep == 0 {
+        // No table to fill (and no rows to pair the queries with): the counts alone.
+        return (Vec::new(), radius_counts(supports, queries, r));
+    }
     let grid = CellGrid::new(supports, r, SUB);
     let shadow = supports.len() as i32;
-    let chunks: Vec<(Vec<i32>, Vec<u32>)> = queries
-        .par_chunks(256)
-        .map_init(Vec::new, |buf, chunk| {
-            let mut idx = Vec::with_capacity(chunk.len() * keep);
-            let mut counts = Vec::with_capacity(chunk.len());
-            for q in chunk {
+    const CHUNK: usize = 256;
+    // Every chunk fills its own slice of the final tables: no per-chunk buffers to join.
+    let mut idx = vec![shadow; queries.len() * keep];
+    let mut counts = vec![0u32; queries.len()];
+    queries.par_chunks(CHUNK).zip(idx.par_chunks_mut(CHUNK * keep)).zip(counts.par_chunks_mut(CHUNK)).for_each_init(
+        Vec::new,
+        |buf, ((chunk, idx), counts)| {
+            for ((q, row), count) in chunk.iter().zip(idx.chunks_mut(keep)).zip(counts) {
                 buf.clear();
                 grid.within(q, r, buf);
-                let n = buf.len();
+                *count = buf.len() as u32;
                 buf.sort_unstable();
                 buf.truncate(keep);
-                idx.extend(buf.iter().map(|&k| (k & 0xffff_ffff) as i32));
-                idx.extend(std::iter::repeat_n(shadow, keep - buf.len()));
-                counts.push(n as u32);
+                for (dst, &k) in row.iter_mut().zip(buf.iter()) {
+                    *dst = (k & 0xffff_ffff) as i32;
+                }
             }
-            (idx, counts)
-        })
-        .collect();
-    let mut idx = Vec::with_capacity(queries.len() * keep);
-    let mut counts = Vec::with_capacity(queries.len());
-    for (i, c) in chunks {
-        idx.extend(i);
-        counts.extend(c);
-    }
+        },
+    );
     (idx, counts)
 }
 
@@ -531,7 +530,13 @@ pub fn knn_within(supports: &[[f32; 3]], queries: &[[f32; 3]], r: f32, k: usize)
 
 /// A `keep`-wide table cut to its first `width` columns, entries mapped by `map`.
 fn narrow(idx: &[i32], keep: usize, width: usize, map: impl Fn(i32) -> i32) -> Vec<i32> {
-    idx.chunks(keep.max(1)).flat_map(|row| row[..width].iter().map(|&i| map(i))).collect()
+    let rows = idx.chunks(keep.max(1));
+    // Sized up front: a flat_map's collect grows (and re-copies) a table of ~10^6 entries.
+    let mut out = Vec::with_capacity(rows.len() * width);
+    for row in rows {
+        out.extend(row[..width].iter().map(|&i| map(i)));
+    }
+    out
 }
 
 /// The level-0 conv (`limit`), p2i and i2p (`k`) tables from one search, when the
@@ -571,7 +576,6 @@ pub fn pixel_level_tables(
     let most = counts.iter().copied().max().unwrap_or(0) as usize;
     let (n, shadow_img) = (pts.len() as i32, img.len() as i32);
     let (wc, wi) = (limit.min(most).min(keep), k.min(most).min(keep));
-    let conv = IndexTable { width: wc, shadow: n, idx: narrow(&idx, keep, wc, |i| i) };
     let i2p = IndexTable {
         width: wi,
         shadow: shadow_img,
@@ -583,6 +587,7 @@ pub fn pixel_level_tables(
         shadow: n,
         idx: level_of.iter().map(|&j| if j < 0 { n } else { idx[j as usize * keep] }).collect(),
     };
+    let conv = IndexTable { width: wc, shadow: n, idx: if wc == keep { idx } else { narrow(&idx, keep, wc, |i| i) } };
     Some((conv, p2i, i2p))
 }
 
