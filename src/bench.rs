@@ -95,7 +95,7 @@ impl CpuClock {
 const TICKS: f64 = 100.0;
 
 fn bench_prepare(frames: usize) -> Result<String> {
-    use crate::prep::{frame, grid, neighbors, pyramid, resize};
+    use crate::prep::{frame, grid, neighbors, pyramid, resize, shard};
     let dir = synth_scene(frames)?;
     let work = dir.join("work");
     let split = dir.join("split.txt");
@@ -182,12 +182,21 @@ fn bench_prepare(frames: usize) -> Result<String> {
         time("prepare_frame (all steps, no I/O)", &mut || {
             prepared = Some(frame::prepare_frame(&recs[0], &loaded, &cfg));
         });
-        let group = vec![prepared.expect("ran"); 8];
+        // As prepare writes them: a batch per frame, its buffers moved in (so a fresh copy
+        // of the group per run, made outside the timing).
+        let mut groups = vec![vec![prepared.expect("ran"); 8]; 5];
         let file = dir.join("encode.parquet");
         let mut encode = None;
         time("Arrow + Parquet encoding (group of 8)", &mut || {
-            encode =
-                Some(crate::prep::shard::to_batch(&group).and_then(|b| crate::io::parquet::write_table(&file, &b, 8)));
+            let group = groups.pop().expect("a group per run");
+            encode = Some((|| {
+                let mut w =
+                    crate::io::parquet::StreamingWriter::create(&file, shard::to_batch(Vec::new())?.schema(), 8)?;
+                for f in group {
+                    w.write(&shard::to_batch(vec![f])?)?;
+                }
+                w.finish()
+            })());
         });
         encode.expect("ran")?;
         if let Some(last) = out.last_mut() {

@@ -54,34 +54,32 @@ impl TableBuilder {
     pub fn f32(self, name: &str, v: impl IntoIterator<Item = f32>) -> Self {
         self.push(name, false, Arc::new(Float32Array::from_iter_values(v)))
     }
-    /// A list<T> column: one variable-length list of primitives per row.
-    pub fn list<T: ArrowPrimitiveType, L: AsRef<[T::Native]>>(
+    /// A list<T> column: one variable-length list of primitives per row. A single row's
+    /// values are moved in, several rows' copied once into an exactly sized buffer: a shard
+    /// row holds millions, and a growing builder re-copied them and faulted in fresh pages
+    /// at every doubling.
+    pub fn list<T: ArrowPrimitiveType, L: Into<Vec<T::Native>>>(
         self,
         name: &str,
         v: impl IntoIterator<Item = L>,
     ) -> Self {
-        // Values copied once into an exactly sized buffer: a shard row holds millions, and
-        // a growing builder re-copied them and faulted in fresh pages at every doubling.
-        let rows: Vec<L> = v.into_iter().collect();
-        let mut values = Vec::with_capacity(rows.iter().map(|r| r.as_ref().len()).sum());
-        for r in &rows {
-            values.extend_from_slice(r.as_ref());
-        }
-        let offsets = OffsetBuffer::from_lengths(rows.iter().map(|r| r.as_ref().len()));
+        let mut rows: Vec<Vec<T::Native>> = v.into_iter().map(Into::into).collect();
+        let offsets = OffsetBuffer::from_lengths(rows.iter().map(Vec::len));
+        let values = if rows.len() == 1 { rows.pop().expect("one row") } else { rows.concat() };
         let item = Arc::new(Field::new_list_field(T::DATA_TYPE, true));
         let values = Arc::new(PrimitiveArray::<T>::new(values.into(), None));
         self.push(name, false, Arc::new(ListArray::new(item, offsets, values, None)))
     }
-    pub fn list_f64<L: AsRef<[f64]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+    pub fn list_f64<L: Into<Vec<f64>>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
         self.list::<Float64Type, L>(name, v)
     }
-    pub fn list_f32<L: AsRef<[f32]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+    pub fn list_f32<L: Into<Vec<f32>>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
         self.list::<Float32Type, L>(name, v)
     }
-    pub fn list_i32<L: AsRef<[i32]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+    pub fn list_i32<L: Into<Vec<i32>>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
         self.list::<Int32Type, L>(name, v)
     }
-    pub fn list_u8<L: AsRef<[u8]>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
+    pub fn list_u8<L: Into<Vec<u8>>>(self, name: &str, v: impl IntoIterator<Item = L>) -> Self {
         self.list::<UInt8Type, L>(name, v)
     }
 
@@ -212,20 +210,6 @@ impl StreamingWriter {
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         let w = self.w.as_mut().expect("not finished");
         w.write(batch).map_err(|e| pq_err(&self.path, e))?;
-        start_writeback(&w.inner().file);
-        Ok(())
-    }
-
-    /// [`StreamingWriter::write`] one row at a time, for tables of large rows (a shard
-    /// frame holds millions of values): the writer's level and index buffers then hold one
-    /// row's values (a few MB, reused from the heap) instead of a whole group's, which glibc's
-    /// allocator (before mimalloc) mapped fresh, page-faulting every page, for every column
-    /// of every group; smaller buffers also stay in cache.
-    pub fn write_rows(&mut self, batch: &RecordBatch) -> Result<()> {
-        let w = self.w.as_mut().expect("not finished");
-        for i in 0..batch.num_rows() {
-            w.write(&batch.slice(i, 1)).map_err(|e| pq_err(&self.path, e))?;
-        }
         start_writeback(&w.inner().file);
         Ok(())
     }

@@ -454,13 +454,17 @@ fn write_unit(
             for msg in rx {
                 match msg {
                     Msg::Frames(frames) => {
-                        let batch = shard::to_batch(&frames)?;
-                        drop(frames);
-                        let w = match &mut writer {
-                            Some(w) => w,
-                            None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
-                        };
-                        w.write_rows(&batch)?;
+                        // A batch per frame: its buffers move into the batch uncopied, and
+                        // the writer's level and index buffers (a usize per value) hold one
+                        // frame's values, reused and in cache, not a group's.
+                        for f in frames {
+                            let batch = shard::to_batch(vec![f])?;
+                            let w = match &mut writer {
+                                Some(w) => w,
+                                None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
+                            };
+                            w.write(&batch)?;
+                        }
                     }
                     Msg::EndGroup => {
                         if let Some(w) = &mut writer {
@@ -472,7 +476,7 @@ fn write_unit(
                             Some(w) => w.finish(),
                             // Every frame failed: an empty table keeps the unit accounted for.
                             None => {
-                                write_table(&path, &shard::to_batch(&[])?, row_group)?;
+                                write_table(&path, &shard::to_batch(Vec::new())?, row_group)?;
                                 file_hash(&path)
                             }
                         };

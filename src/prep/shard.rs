@@ -11,20 +11,22 @@ use arrow::datatypes::{Float32Type, Int32Type, UInt8Type};
 use arrow::record_batch::RecordBatch;
 
 /// (column prefix, level count, accessor) of every index table.
-type TableAccess = fn(&PreparedFrame) -> &Vec<IndexTable>;
+type TableAccess = fn(&mut PreparedFrame) -> &mut Vec<IndexTable>;
 const TABLES: [(&str, usize, TableAccess); 5] = [
-    ("conv", LEVELS, |f| &f.conv),
-    ("pool", LEVELS - 1, |f| &f.pool),
-    ("up", LEVELS - 1, |f| &f.up),
-    ("p2i", LEVELS, |f| &f.p2i),
-    ("i2p", LEVELS, |f| &f.i2p),
+    ("conv", LEVELS, |f| &mut f.conv),
+    ("pool", LEVELS - 1, |f| &mut f.pool),
+    ("up", LEVELS - 1, |f| &mut f.up),
+    ("p2i", LEVELS, |f| &mut f.p2i),
+    ("i2p", LEVELS, |f| &mut f.i2p),
 ];
 
 fn flat(p: &[[f32; 3]]) -> Vec<f32> {
     p.iter().flatten().copied().collect()
 }
 
-pub fn to_batch(frames: &[PreparedFrame]) -> Result<RecordBatch> {
+/// The frames as table rows. Their image and table buffers move into the batch (a
+/// frame's tables are millions of values), so the frames are consumed.
+pub fn to_batch(mut frames: Vec<PreparedFrame>) -> Result<RecordBatch> {
     let mut b = TableBuilder::new()
         .str("dataset", frames.iter().map(|f| f.dataset.as_str()))
         .str("scene", frames.iter().map(|f| f.scene.as_str()))
@@ -36,8 +38,8 @@ pub fn to_batch(frames: &[PreparedFrame]) -> Result<RecordBatch> {
         .f64("cx", frames.iter().map(|f| f.k.cx))
         .f64("cy", frames.iter().map(|f| f.k.cy))
         .list_f64("pose", frames.iter().map(|f| f.pose.transpose().as_slice().to_vec()))
-        .list_u8("rgb", frames.iter().map(|f| &f.rgb))
-        .list_f32("depth", frames.iter().map(|f| &f.depth));
+        .list_u8("rgb", frames.iter_mut().map(|f| std::mem::take(&mut f.rgb)))
+        .list_f32("depth", frames.iter_mut().map(|f| std::mem::take(&mut f.depth)));
     for l in 0..LEVELS {
         b = b.list_f32(&format!("img_pts_l{l}"), frames.iter().map(|f| flat(&f.img_pts[l])));
     }
@@ -47,8 +49,8 @@ pub fn to_batch(frames: &[PreparedFrame]) -> Result<RecordBatch> {
     for (name, levels, get) in TABLES {
         for l in 0..levels {
             b = b
-                .list_i32(&format!("{name}_l{l}"), frames.iter().map(|f| &get(f)[l].idx))
-                .i32(&format!("{name}_l{l}_width"), frames.iter().map(|f| get(f)[l].width as i32));
+                .list_i32(&format!("{name}_l{l}"), frames.iter_mut().map(|f| std::mem::take(&mut get(f)[l].idx)))
+                .i32(&format!("{name}_l{l}_width"), frames.iter_mut().map(|f| get(f)[l].width as i32));
         }
     }
     b.finish()
