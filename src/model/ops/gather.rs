@@ -246,6 +246,7 @@ struct KpAggregateBwd {
 impl KpAggregate {
     /// Calls f(mi, h, s) for every non-zero influence h of one of query i's neighbours (support
     /// row s < rows) on kernel point mi, in (neighbour, mi) order; `h` is scratch of K M.
+    #[inline(always)]
     fn each<T: Real>(&self, i: usize, rows: usize, h: &mut [f32], mut f: impl FnMut(usize, T, usize)) {
         let (k, m) = (self.k, self.m);
         self.infl.row(i, h);
@@ -259,6 +260,30 @@ impl KpAggregate {
                     f(mi, T::from_f64(hv as f64), s);
                 }
             }
+        }
+    }
+
+    /// Query i's output rows [M, C]: the influence-weighted sum of its neighbours' rows of x.
+    #[inline(always)]
+    fn gather_query<T: Real>(&self, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T]) {
+        self.each(i, rows, h, |mi, h: T, s| {
+            for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
+                *oc += h * xv;
+            }
+        })
+    }
+
+    /// Scatters queries `range`'s output gradients g back to the support rows of dx.
+    #[inline(always)]
+    fn scatter_queries<T: Real>(&self, range: std::ops::Range<usize>, g: &[T], c: usize, h: &mut [f32], dx: &mut [T]) {
+        let (m, rows) = (self.m, dx.len() / c.max(1));
+        for i in range {
+            let gi = &g[i * m * c..(i + 1) * m * c];
+            self.each(i, rows, h, |mi, h: T, s| {
+                for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
+                    *dv += h * gv;
+                }
+            });
         }
     }
 
@@ -277,16 +302,9 @@ impl Kernel1 for KpAggregate {
         let n = self.idx.len() / k.max(1);
         self.check(n)?;
         let mut out = vec![T::zero(); n * m * c];
-        out.par_chunks_mut((m * c).max(1)).enumerate().for_each_init(
-            || vec![0f32; k * m],
-            |h, (i, o)| {
-                self.each(i, rows, h, |mi, h: T, s| {
-                    for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
-                        *oc += h * xv;
-                    }
-                })
-            },
-        );
+        out.par_chunks_mut((m * c).max(1))
+            .enumerate()
+            .for_each_init(|| vec![0f32; k * m], |h, (i, o)| kernels::gather_query(self, i, x, rows, c, h, o));
         Ok((out, Shape::from((n, m * c))))
     }
 }
@@ -303,14 +321,7 @@ impl Kernel1 for KpAggregateBwd {
             .map(|p| {
                 let mut dx = vec![T::zero(); self.rows * c];
                 let mut h = vec![0f32; k * m];
-                for i in (p * per).min(n)..((p + 1) * per).min(n) {
-                    let gi = &g[i * mc..(i + 1) * mc];
-                    self.op.each(i, self.rows, &mut h, |mi, h: T, s| {
-                        for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
-                            *dv += h * gv;
-                        }
-                    });
-                }
+                kernels::scatter_queries(&self.op, (p * per).min(n)..((p + 1) * per).min(n), g, c, &mut h, &mut dx);
                 dx
             })
             .collect();
@@ -327,6 +338,25 @@ impl Kernel1 for KpAggregateBwd {
             }
         });
         Ok((dx, Shape::from((self.rows, c))))
+    }
+}
+
+/// The aggregation's loops, compiled for AVX2 too and run so where the CPU has it (the
+/// same f32 operations in the same order: the results are the same bits).
+mod kernels {
+    use super::{KpAggregate, Real};
+    use std::ops::Range;
+
+    crate::cpu::avx2_dispatch! {
+        pub(super) fn gather_query<T: Real>(op: &KpAggregate, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T]) {
+            op.gather_query(i, x, rows, c, h, o)
+        }
+    }
+
+    crate::cpu::avx2_dispatch! {
+        pub(super) fn scatter_queries<T: Real>(op: &KpAggregate, range: Range<usize>, g: &[T], c: usize, h: &mut [f32], dx: &mut [T]) {
+            op.scatter_queries(range, g, c, h, dx)
+        }
     }
 }
 
