@@ -139,19 +139,26 @@ impl Influences for Geometry {
     /// Influences [K, M] of query i's neighbours on the kernel points (f32, as the reference:
     /// the shadow neighbour sits at 1e6 and so has none).
     fn row(&self, i: usize, h: &mut [f32]) {
-        let (q, m) = (self.queries[i], self.m);
-        for (j, hj) in h.chunks_exact_mut(m).enumerate().take(self.k) {
-            let Some(s) = self.supports.get(self.idx[i * self.k + j] as usize) else {
+        influence_row(self, i, h)
+    }
+}
+
+// 16 lanes of correctly rounded f32 operations: AVX2 gives the same bits in half the steps.
+crate::cpu::avx2_dispatch! {
+    fn influence_row(g: &Geometry, i: usize, h: &mut [f32]) {
+        let (q, m) = (g.queries[i], g.m);
+        for (j, hj) in h.chunks_exact_mut(m).enumerate().take(g.k) {
+            let Some(s) = g.supports.get(g.idx[i * g.k + j] as usize) else {
                 hj.fill(0.0);
                 continue;
             };
             let d = [s[0] - q[0], s[1] - q[1], s[2] - q[2]];
-            let [kx, ky, kz] = &self.kernel;
+            let [kx, ky, kz] = &g.kernel;
             let mut lanes = [0f32; 16];
             for l in 0..16 {
                 let e = [d[0] - kx[l], d[1] - ky[l], d[2] - kz[l]];
                 let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-                lanes[l] = (1.0 - dist / self.extent).max(0.0);
+                lanes[l] = (1.0 - dist / g.extent).max(0.0);
             }
             hj.copy_from_slice(&lanes[..m]);
         }
