@@ -95,6 +95,7 @@ impl CpuClock {
 const TICKS: f64 = 100.0;
 
 fn bench_prepare(frames: usize) -> Result<String> {
+    const RUNS: usize = 5;
     use crate::prep::{frame, grid, neighbors, pyramid, resize, shard};
     let dir = synth_scene(frames)?;
     let work = dir.join("work");
@@ -116,9 +117,9 @@ fn bench_prepare(frames: usize) -> Result<String> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
     let steps = pool.install(|| -> Result<Vec<(&str, f64)>> {
         let mut out = Vec::new();
-        // The fastest of 5: this VM's neighbours make single runs vary 2-3x.
+        // The fastest of RUNS: this VM's neighbours make single runs vary 2-3x.
         let mut time = |name, f: &mut dyn FnMut()| {
-            let best = (0..5)
+            let best = (0..RUNS)
                 .map(|_| {
                     let t = Instant::now();
                     f();
@@ -182,21 +183,15 @@ fn bench_prepare(frames: usize) -> Result<String> {
         time("prepare_frame (all steps, no I/O)", &mut || {
             prepared = Some(frame::prepare_frame(&recs[0], &loaded, &cfg));
         });
-        // As prepare writes them: a batch per frame, its buffers moved in (so a fresh copy
-        // of the group per run, made outside the timing).
-        let mut groups = vec![vec![prepared.expect("ran"); 8]; 5];
+        // As prepare writes them, moving the frames' buffers: a fresh copy of the group for
+        // each run (40 frames, a few hundred MB), made outside the timing.
+        let mut groups = vec![vec![prepared.expect("ran"); 8]; RUNS];
         let file = dir.join("encode.parquet");
         let mut encode = None;
         time("Arrow + Parquet encoding (group of 8)", &mut || {
             let group = groups.pop().expect("a group per run");
-            encode = Some((|| {
-                let mut w =
-                    crate::io::parquet::StreamingWriter::create(&file, shard::to_batch(Vec::new())?.schema(), 8)?;
-                for f in group {
-                    w.write(&shard::to_batch(vec![f])?)?;
-                }
-                w.finish()
-            })());
+            let mut w = None;
+            encode = Some(shard::write_frames(&mut w, &file, 8, group).and_then(|_| w.expect("frames").finish()));
         });
         encode.expect("ran")?;
         if let Some(last) = out.last_mut() {

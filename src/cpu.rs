@@ -1,8 +1,11 @@
 //! Run-time CPU dispatch. The crate builds for baseline x86-64 (SSE2), so that its binary
 //! runs anywhere; hot kernels also exist for AVX2 and AVX-512F and are picked by what the
-//! CPU has ([`Simd::detect`]), and the hottest plain image loops are compiled for AVX2 too
-//! ([`avx2_dispatch!`]). In the latter only the instruction set changes: Rust never
-//! contracts a * b + c into an FMA, so both versions compute the same bits.
+//! CPU has ([`Simd::detect`]), and the hottest plain loops (image filters, KPConv's
+//! influences and aggregation) are compiled for AVX2 too ([`avx2_dispatch!`]). In the
+//! latter only the instruction set changes: Rust never contracts a * b + c into an FMA, so
+//! both versions compute the same bits. Check the AVX2 code of a select loop for masked
+//! stores (`vmaskmovps`): they are microcoded on AMD Zen, and a gather-max so compiled ran
+//! 3x slower than its SSE2 version.
 
 /// The widest SIMD kernels this CPU runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -30,9 +33,9 @@ impl Simd {
     }
 }
 
-/// Defines `fn name<T: Bound>(args) -> ret` (the type parameter optional) whose body is
-/// compiled twice, for baseline x86-64 and for AVX2, and runs the AVX2 one where the CPU
-/// supports it.
+/// Defines `fn name<T: Bound>(args) -> ret` (at most one type parameter, with a single
+/// path as its bound) whose body is compiled twice, for baseline x86-64 and for AVX2, and
+/// runs the AVX2 one where the CPU supports it.
 macro_rules! avx2_dispatch {
     ($(#[$m:meta])* $vis:vis fn $name:ident $(<$g:ident: $bound:path>)? ($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$m])*

@@ -384,6 +384,12 @@ mod tests {
                 .unwrap()
         };
         let (p1, p2) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
+        // One row moves its list in, none gives an empty column.
+        for rows in [vec![vec![]], vec![vec![1.5, -2.0]], vec![]] {
+            let one = TableBuilder::new().list_f64("l", rows.clone()).finish().unwrap();
+            write_table(&p1, &one, 1).unwrap();
+            assert_eq!(read_table(&p1).unwrap().list_f64("l").unwrap(), rows);
+        }
         write_table(&p1, &t(), 1).unwrap();
         write_table(&p2, &t(), 1).unwrap();
         assert_eq!(std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());

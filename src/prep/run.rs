@@ -453,19 +453,7 @@ fn write_unit(
             let mut writer: Option<StreamingWriter> = None;
             for msg in rx {
                 match msg {
-                    Msg::Frames(frames) => {
-                        // A batch per frame: its buffers move into the batch uncopied, and
-                        // the writer's level and index buffers (a usize per value) hold one
-                        // frame's values, reused and in cache, not a group's.
-                        for f in frames {
-                            let batch = shard::to_batch(vec![f])?;
-                            let w = match &mut writer {
-                                Some(w) => w,
-                                None => writer.insert(StreamingWriter::create(&path, batch.schema(), row_group)?),
-                            };
-                            w.write(&batch)?;
-                        }
-                    }
+                    Msg::Frames(frames) => shard::write_frames(&mut writer, &path, row_group, frames)?,
                     Msg::EndGroup => {
                         if let Some(w) = &mut writer {
                             w.flush()?;

@@ -6,7 +6,7 @@ use super::neighbors::IndexTable;
 use crate::error::{Error, Result};
 use crate::geom::{Intrinsics, Pose};
 use crate::ingest::Dataset;
-use crate::io::parquet::{Table, TableBuilder};
+use crate::io::parquet::{StreamingWriter, Table, TableBuilder};
 use arrow::datatypes::{Float32Type, Int32Type, UInt8Type};
 use arrow::record_batch::RecordBatch;
 
@@ -54,6 +54,26 @@ pub fn to_batch(mut frames: Vec<PreparedFrame>) -> Result<RecordBatch> {
         }
     }
     b.finish()
+}
+
+/// Appends frames to the shard `w` (created at `path` with the first frame), a batch per
+/// frame: its buffers move into the batch uncopied, and the writer's level and index
+/// buffers (a usize per value) hold one frame's values, reused and in cache, not a group's.
+pub fn write_frames(
+    w: &mut Option<StreamingWriter>,
+    path: &std::path::Path,
+    row_group: usize,
+    frames: Vec<PreparedFrame>,
+) -> Result<()> {
+    for f in frames {
+        let batch = to_batch(vec![f])?;
+        let out = match w {
+            Some(out) => out,
+            None => w.insert(StreamingWriter::create(path, batch.schema(), row_group)?),
+        };
+        out.write(&batch)?;
+    }
+    Ok(())
 }
 
 fn unflat(path: &std::path::Path, v: Vec<f32>, what: &str) -> Result<Vec<[f32; 3]>> {
@@ -134,4 +154,48 @@ pub fn from_table(t: &Table) -> Result<Vec<PreparedFrame>> {
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::parquet::{read_table, write_table};
+    use crate::prep::frame::PrepConfig;
+    use crate::synth::{prepared_frames, SynthConfig, SynthLayout};
+
+    #[test]
+    fn frames_written_a_batch_each_give_the_bytes_of_one_table_and_read_back() {
+        let cfg =
+            SynthConfig { layout: SynthLayout::ThreeDMatch, depth_size: (64, 48), frames: 3, ..SynthConfig::default() };
+        let prep = PrepConfig { size: 32, ..PrepConfig::for_dataset(Dataset::ThreeDMatch) };
+        let frames = prepared_frames(&cfg, 0, &[0, 1, 2], &prep);
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
+        // Row groups of 2: the second group is a partial one.
+        write_table(&a, &to_batch(frames.clone()).unwrap(), 2).unwrap();
+        let mut w = None;
+        write_frames(&mut w, &b, 2, frames.clone()).unwrap();
+        w.expect("frames").finish().unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let back = from_table(&read_table(&b).unwrap()).unwrap();
+        assert_eq!(back.len(), frames.len());
+        for (got, want) in back.iter().zip(&frames) {
+            assert_eq!(got.frame_id, want.frame_id);
+            assert_eq!(
+                (&got.rgb, &got.depth, &got.img_pts, &got.pts),
+                (&want.rgb, &want.depth, &want.img_pts, &want.pts)
+            );
+            for (g, w) in [
+                (&got.conv, &want.conv),
+                (&got.pool, &want.pool),
+                (&got.up, &want.up),
+                (&got.p2i, &want.p2i),
+                (&got.i2p, &want.i2p),
+            ] {
+                let key =
+                    |t: &Vec<IndexTable>| t.iter().map(|t| (t.width, t.shadow, t.idx.clone())).collect::<Vec<_>>();
+                assert_eq!(key(g), key(w));
+            }
+        }
+    }
 }

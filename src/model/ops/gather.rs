@@ -273,10 +273,18 @@ impl KpAggregate {
         })
     }
 
-    /// Scatters queries `range`'s output gradients g back to the support rows of dx.
+    /// Scatters queries `range`'s output gradients g [N, M C] back to the `rows` support
+    /// rows of dx [rows, C].
     #[inline(always)]
-    fn scatter_queries<T: Real>(&self, range: std::ops::Range<usize>, g: &[T], c: usize, h: &mut [f32], dx: &mut [T]) {
-        let (m, rows) = (self.m, dx.len() / c.max(1));
+    fn scatter_queries<T: Real>(
+        &self,
+        range: std::ops::Range<usize>,
+        g: &[T],
+        rows: usize,
+        h: &mut [f32],
+        dx: &mut [T],
+    ) {
+        let (m, c) = (self.m, dx.len() / rows.max(1));
         for i in range {
             let gi = &g[i * m * c..(i + 1) * m * c];
             self.each(i, rows, h, |mi, h: T, s| {
@@ -315,13 +323,23 @@ impl Kernel1 for KpAggregateBwd {
         let (k, m) = (self.op.k, self.op.m);
         let c = mc / m.max(1);
         self.op.check(n)?;
+        if mc != m * c {
+            bail!("kp_aggregate backward: {mc} columns for {m} kernel points");
+        }
         let per = n.div_ceil(BWD_PARTS).max(1);
         let parts: Vec<Vec<T>> = (0..BWD_PARTS)
             .into_par_iter()
             .map(|p| {
                 let mut dx = vec![T::zero(); self.rows * c];
                 let mut h = vec![0f32; k * m];
-                kernels::scatter_queries(&self.op, (p * per).min(n)..((p + 1) * per).min(n), g, c, &mut h, &mut dx);
+                kernels::scatter_queries(
+                    &self.op,
+                    (p * per).min(n)..((p + 1) * per).min(n),
+                    g,
+                    self.rows,
+                    &mut h,
+                    &mut dx,
+                );
                 dx
             })
             .collect();
@@ -354,8 +372,8 @@ mod kernels {
     }
 
     crate::cpu::avx2_dispatch! {
-        pub(super) fn scatter_queries<T: Real>(op: &KpAggregate, range: Range<usize>, g: &[T], c: usize, h: &mut [f32], dx: &mut [T]) {
-            op.scatter_queries(range, g, c, h, dx)
+        pub(super) fn scatter_queries<T: Real>(op: &KpAggregate, range: Range<usize>, g: &[T], rows: usize, h: &mut [f32], dx: &mut [T]) {
+            op.scatter_queries(range, g, rows, h, dx)
         }
     }
 }
