@@ -263,38 +263,6 @@ impl KpAggregate {
         }
     }
 
-    /// Query i's output rows [M, C]: the influence-weighted sum of its neighbours' rows of x.
-    #[inline(always)]
-    fn gather_query<T: Real>(&self, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T]) {
-        self.each(i, rows, h, |mi, h: T, s| {
-            for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
-                *oc += h * xv;
-            }
-        })
-    }
-
-    /// Scatters queries `range`'s output gradients g [N, M C] back to the `rows` support
-    /// rows of dx [rows, C].
-    #[inline(always)]
-    fn scatter_queries<T: Real>(
-        &self,
-        range: std::ops::Range<usize>,
-        g: &[T],
-        rows: usize,
-        h: &mut [f32],
-        dx: &mut [T],
-    ) {
-        let (m, c) = (self.m, dx.len() / rows.max(1));
-        for i in range {
-            let gi = &g[i * m * c..(i + 1) * m * c];
-            self.each(i, rows, h, |mi, h: T, s| {
-                for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
-                    *dv += h * gv;
-                }
-            });
-        }
-    }
-
     fn check(&self, n: usize) -> Result<()> {
         if self.k == 0 || self.idx.len() != n * self.k {
             bail!("kp_aggregate: {} indices for {n} queries of {} neighbours", self.idx.len(), self.k);
@@ -360,20 +328,40 @@ impl Kernel1 for KpAggregateBwd {
 }
 
 /// The aggregation's loops, compiled for AVX2 too and run so where the CPU has it (the
-/// same f32 operations in the same order: the results are the same bits).
+/// same floating-point operations in the same order: the results are the same bits).
 mod kernels {
     use super::{KpAggregate, Real};
     use std::ops::Range;
 
     crate::cpu::avx2_dispatch! {
-        pub(super) fn gather_query<T: Real>(op: &KpAggregate, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T]) {
-            op.gather_query(i, x, rows, c, h, o)
+        /// Query i's output rows o [M, C]: the influence-weighted sum of its neighbours' rows
+        /// of x.
+        pub(super) fn gather_query<T: Real>(
+            op: &KpAggregate, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T],
+        ) {
+            op.each(i, rows, h, |mi, h: T, s| {
+                for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
+                    *oc += h * xv;
+                }
+            })
         }
     }
 
     crate::cpu::avx2_dispatch! {
-        pub(super) fn scatter_queries<T: Real>(op: &KpAggregate, range: Range<usize>, g: &[T], rows: usize, h: &mut [f32], dx: &mut [T]) {
-            op.scatter_queries(range, g, rows, h, dx)
+        /// Scatters queries `range`'s output gradients g [N, M C] back to the `rows` support
+        /// rows of dx [rows, C].
+        pub(super) fn scatter_queries<T: Real>(
+            op: &KpAggregate, range: Range<usize>, g: &[T], rows: usize, h: &mut [f32], dx: &mut [T],
+        ) {
+            let (m, c) = (op.m, dx.len() / rows.max(1));
+            for i in range {
+                let gi = &g[i * m * c..(i + 1) * m * c];
+                op.each(i, rows, h, |mi, h: T, s| {
+                    for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
+                        *dv += h * gv;
+                    }
+                });
+            }
         }
     }
 }
