@@ -1,13 +1,16 @@
 //! 2-D convolution, NCHW, square kernels, symmetric zero padding: im2col + gemm with an
 //! analytic backward (dW = dY colsᵀ, dX = col2im(Wᵀ dY)), both gemms too. candle's own conv2d
 //! runs its input gradient through a direct-loop conv_transpose2d, several times slower
-//! (shared/spec/candle-notes.md 3a).
+//! (shared/spec/candle-notes.md 3a). The stride-1, pad-1 3x3 layers, most of the network's
+//! arithmetic, take Winograd's algorithm instead ([`winograd`]).
 
 use super::{fwd2, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::time::Instant;
+
+mod winograd;
 
 /// An im2col tile holds about this many elements, so that it is still in cache when the gemm
 /// reads it back, but is at least `MIN_TILE_COLS` wide so that each gemm stays efficient.
@@ -59,6 +62,11 @@ impl Geom {
     /// A 1x1 stride-1 unpadded conv reads the image itself as its column matrix.
     fn direct(&self) -> bool {
         self.k == 1 && self.s == 1 && self.p == 0
+    }
+
+    /// Stride-1 3x3 convolutions that keep the image size go through [`winograd`].
+    fn winograd(&self) -> bool {
+        self.k == 3 && self.s == 1 && self.p == 1
     }
 
     /// Output rows per im2col tile.
@@ -267,11 +275,15 @@ struct Conv {
 impl Kernel2 for Conv {
     fn run<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], sw: &Shape) -> Result<(Vec<T>, Shape)> {
         let g = Geom::new(sx, sw, self.stride, self.pad)?;
+        let shape = Shape::from((g.b, g.co, g.ho, g.wo));
+        if g.winograd() {
+            return Ok((winograd::forward(&g, winograd::Tiles::new(&g), x, w), shape));
+        }
         let mut y = vec![T::zero(); g.b * g.co * g.np()];
         y.par_chunks_mut(g.co * g.np())
             .zip(x.par_chunks(g.x_len()))
             .for_each_init(|| vec![T::zero(); g.tile_len()], |cols, (yb, xb)| fwd_image(&g, w, xb, yb, cols));
-        Ok((y, Shape::from((g.b, g.co, g.ho, g.wo))))
+        Ok((y, shape))
     }
 }
 
@@ -320,6 +332,10 @@ impl Kernel2 for ConvBwd {
         let (nx, nw) = (g.b * g.x_len(), g.co * g.kk());
         let mut out = vec![T::zero(); nx + nw];
         let (dx, dw) = out.split_at_mut(nx);
+        if g.winograd() {
+            winograd::backward(&g, winograd::Tiles::new(&g), self.need, &w, x, dy, dx, dw);
+            return Ok((out, Shape::from(nx + nw)));
+        }
         let scratch = || Scratch {
             dw: vec![T::zero(); if self.need.dw { nw } else { 0 }],
             cols: vec![T::zero(); if self.need.dw { g.tile_len() } else { 0 }],
