@@ -16,6 +16,9 @@ pub enum Which {
     Corr,
     /// PointMBF descriptors for one pair of 128x128 views (eval mode), all cores.
     Features,
+    /// The network's convolution layers at `--batch` images (2: one pair's views; 16: a
+    /// training batch), ours against candle's conv2d, forward and backward, in GFLOP/s.
+    Conv,
     /// Heap and peak RSS of a cold prepare (ingest, pairs, prepare) at ScanNet scale (`--frames`,
     /// e.g. 2500000, tiny raw `.sens` frames).
     PrepareMemory,
@@ -35,6 +38,7 @@ pub fn run(which: Which, frames: usize, batch: usize) -> Result<String> {
             crate::register::correspondences::bench_correspondences(16384)
         )),
         Which::Features => crate::model::infer::bench_features(frames.clamp(1, 20)),
+        Which::Conv => Ok(crate::model::ops::conv::bench_conv(batch.max(1))),
         Which::Train => crate::train::bench_step(batch.max(1), frames.clamp(1, 5)),
     }
 }

@@ -440,11 +440,12 @@ fn bench_layer(l: (usize, usize, usize, usize, usize, usize), b: usize, reps: us
     Ok((t, diff))
 }
 
-/// Times this op against candle's conv2d on the network's layer shapes, f32, at batch 2
-/// (inference) and 16 (training: 8 pairs x 2 views), and reports GFLOP/s (forward + backward
-/// counted as 3 forward passes) and the agreement of the two. Meant for release builds.
-pub fn bench_conv() -> String {
-    match bench(&LAYERS, &[2, 16], 3) {
+/// Times this op against candle's conv2d on the network's layer shapes, f32, at `batch`
+/// images (2: inference on a pair; 16: training, 8 pairs x 2 views), and reports GFLOP/s
+/// (direct-convolution FLOPs, also for the Winograd layers; forward + backward counted as 3
+/// forward passes) and the agreement of the two. Meant for release builds.
+pub fn bench_conv(batch: usize) -> String {
+    match bench(&LAYERS, &[batch], 3) {
         Ok(s) => s,
         Err(e) => format!("bench_conv failed: {e}"),
     }
@@ -611,7 +612,7 @@ pub(crate) mod tests {
     #[test]
     #[ignore = "a benchmark of a minute or more; run in release"]
     fn bench_conv_network() {
-        let report = bench_conv();
+        let report = [bench_conv(2), bench_conv(16)].concat();
         println!("{report}");
         assert_agrees(&report, 2 * LAYERS.len());
     }
