@@ -245,25 +245,31 @@ struct KpAggregateBwd {
 
 impl KpAggregate {
     /// Calls f(mi, h, s) for every non-zero influence h of one of query i's neighbours (support
-    /// row s < rows) on kernel point mi, in (neighbour, mi) order; `h` is scratch of K M.
+    /// row s < rows) on kernel point mi, in (neighbour, mi) order; `h` is scratch of K M. Only
+    /// a few of a neighbour's M influences are non-zero, at unpredictable places: a bit mask of
+    /// them is walked instead of a branch per influence, which cost more than the channel loop
+    /// it guarded.
     #[inline(always)]
     fn each<T: Real>(&self, i: usize, rows: usize, h: &mut [f32], mut f: impl FnMut(usize, T, usize)) {
         let (k, m) = (self.k, self.m);
         self.infl.row(i, h);
-        for j in 0..k {
-            let s = self.idx[i * k + j] as usize;
-            if s >= rows {
+        for (&j, hj) in self.idx[i * k..(i + 1) * k].iter().zip(h.chunks_exact(m)) {
+            if j as usize >= rows {
                 continue;
             }
-            for (mi, &hv) in h[j * m..(j + 1) * m].iter().enumerate() {
-                if hv != 0.0 {
-                    f(mi, T::from_f64(hv as f64), s);
-                }
+            let mut mask = hj.iter().enumerate().fold(0u32, |acc, (mi, &hv)| acc | (u32::from(hv != 0.0) << mi));
+            while mask != 0 {
+                let mi = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                f(mi, T::from_f64(hj[mi] as f64), j as usize);
             }
         }
     }
 
     fn check(&self, n: usize) -> Result<()> {
+        if !(1..=32).contains(&self.m) {
+            bail!("kp_aggregate: {} kernel points (1 to 32 supported)", self.m);
+        }
         if self.k == 0 || self.idx.len() != n * self.k {
             bail!("kp_aggregate: {} indices for {n} queries of {} neighbours", self.idx.len(), self.k);
         }
