@@ -44,7 +44,7 @@ impl G2v {
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
         let cat = Tensor::cat(&[feat_i, &rows_image(&mapped, s, h, w)?], 1)?;
-        let fused = relu(&self.bn.forward(&self.conv.forward(&cat)?, ctx)?)?;
+        let fused = relu(&self.conv.forward_bn(&cat, &self.bn, ctx)?)?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);
         Ok(fused)
     }

@@ -58,6 +58,24 @@ impl Conv2d {
             None => Ok(y),
         }
     }
+
+    /// This conv, then `bn`. With running statistics the norm is an affine map per channel:
+    /// its scale goes into the weights and its shift into the bias, so that the output is
+    /// passed over once (the bias) instead of three times (bias, scale, shift).
+    pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, ctx: &Ctx) -> Result<Tensor> {
+        match ctx.bn {
+            BnMode::Eval => {
+                let (scale, shift) = bn.eval_affine()?;
+                let w = self.w.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+                let shift = match &self.b {
+                    Some(b) => ((b * &scale)? + shift)?,
+                    None => shift,
+                };
+                super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift.reshape((1, (), 1, 1))?)
+            }
+            BnMode::Batch => bn.forward(&self.forward(x)?, ctx),
+        }
+    }
 }
 
 /// BatchNorm2d. In batch mode the statistics are taken per view group (the reference runs
@@ -85,13 +103,19 @@ impl BatchNorm {
         })
     }
 
+    /// Eval mode's per-channel scale and shift: y = x scale + shift.
+    fn eval_affine(&self) -> Result<(Tensor, Tensor)> {
+        let scale = (&self.weight / (&self.var + BN_EPS)?.sqrt()?)?;
+        let shift = (&self.bias - (&self.mean * &scale)?)?;
+        Ok((scale, shift))
+    }
+
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
         let (s, c, h, w) = x.dims4()?;
         let per = |t: &Tensor| t.reshape((1, c, 1, 1));
         match ctx.bn {
             BnMode::Eval => {
-                let scale = (&self.weight / (&self.var + BN_EPS)?.sqrt()?)?;
-                let shift = (&self.bias - (&self.mean * &scale)?)?;
+                let (scale, shift) = self.eval_affine()?;
                 x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)
             }
             BnMode::Batch => {
@@ -143,7 +167,7 @@ impl ConvBlock {
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
-        let y = self.bn.forward(&self.conv.forward(x)?, ctx)?;
+        let y = self.conv.forward_bn(x, &self.bn, ctx)?;
         if self.relu {
             relu(&y)
         } else {
@@ -180,10 +204,10 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
-        let y = relu(&self.bn1.forward(&self.conv1.forward(x)?, ctx)?)?;
-        let y = self.bn2.forward(&self.conv2.forward(&y)?, ctx)?;
+        let y = relu(&self.conv1.forward_bn(x, &self.bn1, ctx)?)?;
+        let y = self.conv2.forward_bn(&y, &self.bn2, ctx)?;
         let short = match &self.downsample {
-            Some((conv, bn)) => bn.forward(&conv.forward(x)?, ctx)?,
+            Some((conv, bn)) => conv.forward_bn(x, bn, ctx)?,
             None => x.clone(),
         };
         relu(&(y + short)?)
@@ -223,7 +247,43 @@ impl UpBlock {
     /// Returns the interpolated map too (a recorded intermediate of the reference).
     pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
         let up = upsample_bilinear2x(coarse)?;
-        let y = self.bn.forward(&self.conv.forward(&Tensor::cat(&[&up, skip], 1)?)?, ctx)?;
+        let y = self.conv.forward_bn(&Tensor::cat(&[&up, skip], 1)?, &self.bn, ctx)?;
         Ok((prelu(&y, &self.slope)?, up))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ops::gradcheck::uniform;
+    use crate::model::params::Params;
+
+    /// With running statistics, the folded conv + norm is the conv followed by the norm, in
+    /// value and in the gradients of the conv's and the norm's parameters.
+    #[test]
+    fn folded_eval_norm_equals_conv_then_norm() {
+        let named = [
+            ("c.weight", uniform(&[5, 3, 3, 3], -1.0, 1.0, 1)),
+            ("c.bias", uniform(&[5], -1.0, 1.0, 2)),
+            ("n.weight", uniform(&[5], 0.5, 2.0, 3)),
+            ("n.bias", uniform(&[5], -1.0, 1.0, 4)),
+            ("n.running_mean", uniform(&[5], -1.0, 1.0, 5)),
+            ("n.running_var", uniform(&[5], 0.1, 3.0, 6)),
+        ];
+        let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
+        let vb = params.var_builder(DType::F64);
+        let conv = Conv2d::new(3, 5, 3, 1, true, ConvInit::Default, &vb.pp("c")).unwrap();
+        let bn = BatchNorm::new(5, &vb.pp("n")).unwrap();
+        let (x, cot) = (uniform(&[2, 3, 6, 7], -1.0, 1.0, 7), uniform(&[2, 5, 6, 7], -1.0, 1.0, 8));
+        let ctx = Ctx::inference(BnMode::Eval);
+        let ways = [conv.forward_bn(&x, &bn, &ctx).unwrap(), bn.forward(&conv.forward(&x).unwrap(), &ctx).unwrap()];
+        let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(max((&ways[0] - &ways[1]).unwrap()) < 1e-12 * max(ways[1].clone()));
+        let grads: Vec<_> = ways.iter().map(|y| (y * &cot).unwrap().sum_all().unwrap().backward().unwrap()).collect();
+        for name in ["c.weight", "c.bias", "n.weight", "n.bias"] {
+            let v = params.var(name).unwrap();
+            let (a, b) = (grads[0].get(&v).unwrap(), grads[1].get(&v).unwrap());
+            assert!(max((a - b).unwrap()) < 1e-12 * max(b.clone()), "{name}");
+        }
     }
 }
