@@ -101,7 +101,6 @@ pub struct GatherMax {
 impl GatherMax {
     /// The maxima of each output element and, with `track`, its winning neighbour (u32::MAX:
     /// a shadow row won; empty without `track`, which forward does not need), rows in parallel.
-    /// Written as selects, so that the channel loop vectorises.
     fn reduce<T: Real>(&self, x: &[T], m: usize, c: usize, track: bool) -> (Vec<u32>, Vec<T>) {
         let n = self.idx.len() / self.k.max(1);
         let mut arg = vec![u32::MAX; if track { n * c } else { 0 }];
@@ -122,17 +121,7 @@ impl GatherMax {
                     }
                     continue;
                 }
-                let step = |bv: &mut T, xv: T| {
-                    let gt = xv > *bv;
-                    *bv = if gt { xv } else { *bv };
-                    gt
-                };
-                match a.as_deref_mut() {
-                    None => b.iter_mut().zip(xr).for_each(|(bv, &xv)| _ = step(bv, xv)),
-                    Some(a) => b.iter_mut().zip(a.iter_mut()).zip(xr).for_each(|((bv, av), &xv)| {
-                        *av = if step(bv, xv) { w } else { *av };
-                    }),
-                }
+                max_step::run(b, a.as_deref_mut(), xr, w);
             }
         };
         if track {
@@ -141,6 +130,79 @@ impl GatherMax {
             rows.for_each(|(i, b)| each(i, b, None));
         }
         (arg, best)
+    }
+}
+
+/// One neighbour's step of [`GatherMax`]: b = x where x > b (b kept where equal or NaN), and
+/// a = w there. Compiled by LLVM for AVX2, this select became a masked store, microcoded on
+/// AMD Zen and 3x slower than SSE2; in f32 it runs on explicit AVX max and blend instead,
+/// whose semantics are exactly the select's.
+mod max_step {
+    use super::Real;
+    use candle_core::DType;
+
+    pub(super) fn run<T: Real>(b: &mut [T], a: Option<&mut [u32]>, x: &[T], w: u32) {
+        assert_eq!(b.len(), x.len(), "gather_max: row lengths");
+        #[cfg(target_arch = "x86_64")]
+        if T::DTYPE == DType::F32 && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: T is f32 (its DTYPE says so), so the slices are f32 slices of the same
+            // lengths; the CPU has AVX2 (checked just above).
+            unsafe {
+                let b = std::slice::from_raw_parts_mut(b.as_mut_ptr().cast::<f32>(), b.len());
+                let x = std::slice::from_raw_parts(x.as_ptr().cast::<f32>(), x.len());
+                return avx2(b, a, x, w);
+            }
+        }
+        match a {
+            None => b.iter_mut().zip(x).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv }),
+            Some(a) => {
+                for ((bv, av), &xv) in b.iter_mut().zip(a.iter_mut()).zip(x) {
+                    let gt = xv > *bv;
+                    *bv = if gt { xv } else { *bv };
+                    *av = if gt { w } else { *av };
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2(b: &mut [f32], a: Option<&mut [u32]>, x: &[f32], w: u32) {
+        use std::arch::x86_64::*;
+        let n = b.len() / 8 * 8;
+        // SAFETY (every block): loads and stores of 8 lanes at l < n <= len of b, x and a.
+        match a {
+            None => {
+                for l in (0..n).step_by(8) {
+                    unsafe {
+                        let (bp, xv) = (b.as_mut_ptr().add(l), _mm256_loadu_ps(x.as_ptr().add(l)));
+                        // max_ps(x, b) = x > b ? x : b.
+                        _mm256_storeu_ps(bp, _mm256_max_ps(xv, _mm256_loadu_ps(bp)));
+                    }
+                }
+                for l in n..b.len() {
+                    b[l] = if x[l] > b[l] { x[l] } else { b[l] };
+                }
+            }
+            Some(a) => {
+                assert_eq!(a.len(), b.len(), "gather_max: argmax row length");
+                let wv = _mm256_castsi256_ps(_mm256_set1_epi32(w as i32));
+                for l in (0..n).step_by(8) {
+                    unsafe {
+                        let (bp, ap) = (b.as_mut_ptr().add(l), a.as_mut_ptr().add(l).cast::<f32>());
+                        let (xv, bv) = (_mm256_loadu_ps(x.as_ptr().add(l)), _mm256_loadu_ps(bp));
+                        let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(xv, bv);
+                        _mm256_storeu_ps(bp, _mm256_blendv_ps(bv, xv, gt));
+                        _mm256_storeu_ps(ap, _mm256_blendv_ps(_mm256_loadu_ps(ap), wv, gt));
+                    }
+                }
+                for l in n..b.len() {
+                    let gt = x[l] > b[l];
+                    b[l] = if gt { x[l] } else { b[l] };
+                    a[l] = if gt { w } else { a[l] };
+                }
+            }
+        }
     }
 }
 
@@ -402,6 +464,35 @@ mod tests {
 
     fn idx(v: &[u32]) -> Arc<Vec<u32>> {
         Arc::new(v.to_vec())
+    }
+
+    /// The f32 step (AVX2 where the CPU has it) is the select `x > b ? x : b` bit for bit:
+    /// ties keep b (also +0 against -0), NaN never wins, a tail shorter than 8 lanes.
+    #[test]
+    fn max_step_in_f32_is_the_select() {
+        let x: Vec<f32> =
+            [1.0, -0.0, 0.0, f32::NAN, 2.0, -3.0, 5.0, 0.5, 7.0, -0.0, 4.0, 1.0, 9.0, f32::NAN, -1.0, 2.5]
+                .iter()
+                .cycle()
+                .take(19)
+                .copied()
+                .collect();
+        let b0: Vec<f32> = [1.0, 0.0, -0.0, 1.0, f32::NAN, -2.0, 6.0, 0.5, 0.0, 0.0, -4.0, 3.0]
+            .iter()
+            .cycle()
+            .take(19)
+            .copied()
+            .collect();
+        let (mut b, mut a, mut b_only) = (b0.clone(), vec![7u32; 19], b0.clone());
+        max_step::run(&mut b, Some(&mut a), &x, 3);
+        max_step::run(&mut b_only, None, &x, 3);
+        for l in 0..19 {
+            let gt = x[l] > b0[l];
+            let want = if gt { x[l] } else { b0[l] };
+            assert_eq!(b[l].to_bits(), want.to_bits(), "lane {l}");
+            assert_eq!(b_only[l].to_bits(), want.to_bits(), "lane {l}");
+            assert_eq!(a[l], if gt { 3 } else { 7 }, "lane {l}");
+        }
     }
 
     #[test]
