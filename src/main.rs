@@ -237,7 +237,7 @@ enum Cmd {
         which: mbf_pipe::bench::Which,
         #[arg(long, default_value_t = 120)]
         frames: usize,
-        /// Pairs per step (`bench train`).
+        /// Pairs per step (`bench train`), or images (`bench conv`).
         #[arg(long, default_value_t = 2)]
         batch: usize,
     },

@@ -129,8 +129,9 @@ fn train48_network_gradients_and_running_stats_match() {
 
 /// The whole step: network, matches, RANSAC on the recorded subsets, both renders, the loss
 /// terms, every parameter gradient through the renderer and the Procrustes SVD, and the Adam
-/// update. GOLDEN.md: the render is discontinuous, so end to end ~1e-3 gradient agreement is
-/// what a forward agreeing to ~1e-6 can expect.
+/// update, in f32. GOLDEN.md: the render is discontinuous, so end to end ~1e-3 gradient
+/// agreement is what a forward agreeing to ~1e-6 can expect at best; a near-tie max flipped
+/// by our rounding adds more (top of this file). Measured: 7.0e-3 overall, worst 9.2e-3.
 #[test]
 fn train48_whole_step_losses_gradients_and_update_match() {
     use mbf_pipe::train::adam::{Adam, AdamConfig};

@@ -61,7 +61,7 @@ impl Conv2d {
 
     /// This conv, then `bn`. With running statistics the norm is an affine map per channel:
     /// its scale goes into the weights and its shift into the bias, so that the output is
-    /// passed over once (the bias) instead of three times (bias, scale, shift).
+    /// passed over once (the bias) instead of twice or, with a conv bias, three times.
     pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, ctx: &Ctx) -> Result<Tensor> {
         match ctx.bn {
             BnMode::Eval => {
@@ -259,7 +259,8 @@ mod tests {
     use crate::model::params::Params;
 
     /// With running statistics, the folded conv + norm is the conv followed by the norm, in
-    /// value and in the gradients of the conv's and the norm's parameters.
+    /// value and in the gradients of the conv's and the norm's parameters, with and without a
+    /// conv bias.
     #[test]
     fn folded_eval_norm_equals_conv_then_norm() {
         let named = [
@@ -272,18 +273,23 @@ mod tests {
         ];
         let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
         let vb = params.var_builder(DType::F64);
-        let conv = Conv2d::new(3, 5, 3, 1, true, ConvInit::Default, &vb.pp("c")).unwrap();
         let bn = BatchNorm::new(5, &vb.pp("n")).unwrap();
         let (x, cot) = (uniform(&[2, 3, 6, 7], -1.0, 1.0, 7), uniform(&[2, 5, 6, 7], -1.0, 1.0, 8));
         let ctx = Ctx::inference(BnMode::Eval);
-        let ways = [conv.forward_bn(&x, &bn, &ctx).unwrap(), bn.forward(&conv.forward(&x).unwrap(), &ctx).unwrap()];
         let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        assert!(max((&ways[0] - &ways[1]).unwrap()) < 1e-12 * max(ways[1].clone()));
-        let grads: Vec<_> = ways.iter().map(|y| (y * &cot).unwrap().sum_all().unwrap().backward().unwrap()).collect();
-        for name in ["c.weight", "c.bias", "n.weight", "n.bias"] {
-            let v = params.var(name).unwrap();
-            let (a, b) = (grads[0].get(&v).unwrap(), grads[1].get(&v).unwrap());
-            assert!(max((a - b).unwrap()) < 1e-12 * max(b.clone()), "{name}");
+        for bias in [true, false] {
+            let conv = Conv2d::new(3, 5, 3, 1, bias, ConvInit::Default, &vb.pp("c")).unwrap();
+            let ways = [conv.forward_bn(&x, &bn, &ctx).unwrap(), bn.forward(&conv.forward(&x).unwrap(), &ctx).unwrap()];
+            assert!(max((&ways[0] - &ways[1]).unwrap()) < 1e-12 * max(ways[1].clone()), "bias {bias}");
+            let grads: Vec<_> =
+                ways.iter().map(|y| (y * &cot).unwrap().sum_all().unwrap().backward().unwrap()).collect();
+            let names: &[&str] =
+                if bias { &["c.weight", "c.bias", "n.weight", "n.bias"] } else { &["c.weight", "n.weight", "n.bias"] };
+            for name in names {
+                let v = params.var(name).unwrap();
+                let (a, b) = (grads[0].get(&v).unwrap(), grads[1].get(&v).unwrap());
+                assert!(max((a - b).unwrap()) < 1e-12 * max(b.clone()), "{name}, bias {bias}");
+            }
         }
     }
 }

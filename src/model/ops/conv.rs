@@ -222,11 +222,18 @@ fn fwd_image<T: Real>(g: &Geom, w: &[T], x: &[T], y: &mut [T], cols: &mut [T]) {
     }
 }
 
-/// One worker's buffers for the backward pass, and its share of dW.
+/// One worker's buffers for the backward pass.
 struct Scratch<T> {
-    dw: Vec<T>,
     cols: Vec<T>,
     dcols: Vec<T>,
+}
+
+/// The per-image shares of dW added up in image order, so that dW does not depend on how
+/// the images were spread over threads.
+fn sum_in_order<T: Real>(parts: &[Vec<T>], sum: &mut [T]) {
+    for part in parts {
+        sum.iter_mut().zip(part).for_each(|(a, &b)| *a += b);
+    }
 }
 
 /// Which gradients to compute: a constant input (the image) needs no dX.
@@ -236,14 +243,24 @@ struct Need {
     dw: bool,
 }
 
-/// dW += dY_b cols_bᵀ and dX_b = col2im(Wᵀ dY_b), tile by tile; dx starts at zero.
-fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], x: &[T], dy: &[T], dx: &mut [T], s: &mut Scratch<T>) {
+/// Backward operands, of one image or a batch: the input and the output gradient, and dX
+/// and dW (or one image's share of it; both zeroed) to fill.
+struct BwdIo<'a, T> {
+    x: &'a [T],
+    dy: &'a [T],
+    dx: &'a mut [T],
+    dw: &'a mut [T],
+}
+
+/// dW_b = dY_b cols_bᵀ and dX_b = col2im(Wᵀ dY_b), tile by tile.
+fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], io: BwdIo<T>, s: &mut Scratch<T>) {
+    let BwdIo { x, dy, dx, dw } = io;
     let (kk, np, par) = (g.kk(), g.np(), g.par());
     let wt = Mat { data: w, rs: 1, cs: kk };
     if g.direct() {
         let dym = Mat { data: dy, rs: np, cs: 1 };
         if need.dw {
-            gemm_into(&mut s.dw, kk, true, dym, Mat { data: x, rs: 1, cs: np }, (g.co, kk, np), par);
+            gemm_into(dw, kk, true, dym, Mat { data: x, rs: 1, cs: np }, (g.co, kk, np), par);
         }
         if need.dx {
             gemm_into(dx, np, false, wt, dym, (kk, np, g.co), par);
@@ -256,7 +273,7 @@ fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], x: &[T], dy: &[T], dx: &mut
         if need.dw {
             let cols = &mut s.cols[..kk * t];
             im2col(g, x, tile, cols);
-            gemm_into(&mut s.dw, kk, true, dyt, Mat { data: cols, rs: 1, cs: t }, (g.co, kk, t), par);
+            gemm_into(dw, kk, true, dyt, Mat { data: cols, rs: 1, cs: t }, (g.co, kk, t), par);
         }
         if need.dx {
             let dcols = &mut s.dcols[..kk * t];
@@ -289,7 +306,7 @@ impl Kernel2 for Conv {
 
 impl CustomOp2 for Conv {
     fn name(&self) -> &'static str {
-        "conv2d_im2col"
+        "conv2d"
     }
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd2(self, s1, l1, s2, l2)
@@ -333,36 +350,26 @@ impl Kernel2 for ConvBwd {
         let mut out = vec![T::zero(); nx + nw];
         let (dx, dw) = out.split_at_mut(nx);
         if g.winograd() {
-            winograd::backward(&g, winograd::Tiles::new(&g), self.need, &w, x, dy, dx, dw);
+            winograd::backward(&g, winograd::Tiles::new(&g), self.need, &w, BwdIo { x, dy, dx, dw });
             return Ok((out, Shape::from(nx + nw)));
         }
         let scratch = || Scratch {
-            dw: vec![T::zero(); if self.need.dw { nw } else { 0 }],
             cols: vec![T::zero(); if self.need.dw { g.tile_len() } else { 0 }],
             dcols: vec![T::zero(); if self.need.dx { g.tile_len() } else { 0 }],
         };
-        let parts: Vec<Vec<T>> = dx
-            .par_chunks_mut(g.x_len())
-            .zip(x.par_chunks(g.x_len()))
-            .zip(dy.par_chunks(g.co * g.np()))
-            .fold(scratch, |mut s, ((dxb, xb), dyb)| {
-                bwd_image(&g, self.need, &w, xb, dyb, dxb, &mut s);
-                s
-            })
-            .map(|s| s.dw)
-            .collect();
-        if self.need.dw {
-            for part in &parts {
-                dw.iter_mut().zip(part).for_each(|(a, &b)| *a += b);
-            }
-        }
+        let mut parts: Vec<Vec<T>> = (0..g.b).map(|_| vec![T::zero(); if self.need.dw { nw } else { 0 }]).collect();
+        dx.par_chunks_mut(g.x_len())
+            .zip(parts.par_iter_mut())
+            .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
+            .for_each_init(scratch, |s, ((dx, dw), (x, dy))| bwd_image(&g, self.need, &w, BwdIo { x, dy, dx, dw }, s));
+        sum_in_order(&parts, dw);
         Ok((out, Shape::from(nx + nw)))
     }
 }
 
 impl CustomOp2 for ConvBwd {
     fn name(&self) -> &'static str {
-        "conv2d_im2col_bwd"
+        "conv2d_bwd"
     }
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd2(self, s1, l1, s2, l2)
@@ -542,8 +549,9 @@ pub(crate) mod tests {
         }
     }
 
-    /// Shapes where the im2col tiles split an image (the last tile ragged), at the golden
-    /// tests' sizes, against candle's own conv2d: forward, dX and dW.
+    /// At the golden tests' sizes, against candle's own conv2d (forward, dX and dW): stride-1
+    /// 3x3 layers (Winograd), and shapes where the im2col tiles split an image (the last tile
+    /// ragged).
     #[test]
     fn conv_agrees_with_candle_conv2d_in_f64_and_f32() {
         let cases = [
@@ -556,7 +564,7 @@ pub(crate) mod tests {
         ];
         for (i, &(b, ci, co, k, s, h, w)) in cases.iter().enumerate() {
             let g = Geom::new(&Shape::from((b, ci, h, w)), &Shape::from((co, ci, k, k)), s, k / 2).unwrap();
-            assert!(i == 0 || g.direct() || g.tiles().count() > 1, "case {i} does not tile");
+            assert!(g.winograd() || g.direct() || g.tiles().count() > 1, "case {i} does not tile");
             let x = uniform(&[b, ci, h, w], -1.0, 1.0, 30 + i as u64);
             let wt = uniform(&[co, ci, k, k], -0.2, 0.2, 40 + i as u64);
             for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 2e-5)] {

@@ -1,5 +1,5 @@
-//! Winograd F(2x2, 3x3) for the stride-1, pad-1 3x3 convolutions (38.6 of the visual
-//! branch's 41.6 GFLOP at 128x128): each 2x2 output tile is A^T [(G g G^T) ⊙ (B^T d B)] A of
+//! Winograd F(2x2, 3x3) for the stride-1, pad-1 3x3 convolutions (38.8 GFLOP of a 128x128
+//! pair's two views, nearly all of the visual branch): each 2x2 output tile is A^T [(G g G^T) ⊙ (B^T d B)] A of
 //! its 4x4 input patch d (Lavin & Gray 2016), so the gemms do 16 products per tile where
 //! im2col does 36, 2.25x fewer. The backward pass is the exact adjoint of these linear maps,
 //! with its own gemms in the transformed domain:
@@ -7,13 +7,13 @@
 //! Tensors in the transformed domain are [16][channels][tiles] (tiles row-major), worked in
 //! chunks of tile rows so that a chunk stays in cache between its transforms and gemms.
 
-use super::{gemm_into, Geom, Mat, Need, Real};
+use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-/// A chunk's transformed input and output together hold about this many elements (2^18 and
-/// 2^19 were slower in `bench features`), but a chunk has at least `MIN_TILES` tiles (the
-/// gemms' column count).
+/// A chunk's transformed input and output together hold at most this many elements (2^18,
+/// 2^19 and 2^22 were slower in `bench features`), unless that is fewer than `MIN_TILES`
+/// tiles (the gemms' column count; an image or its last chunk may have fewer still).
 const CHUNK_ELEMS: usize = 1 << 20;
 const MIN_TILES: usize = 128;
 
@@ -181,7 +181,7 @@ fn join_pairs<T: Real>(dst: &mut [T], a: &[T], b: &[T]) {
     }
 }
 
-/// `n` consecutive `len`-long rows of `buf`, as separate slices.
+/// `N` consecutive `len`-long rows of `buf`, as separate slices.
 #[inline(always)]
 fn rows<T, const N: usize>(buf: &mut [T], len: usize) -> [&mut [T]; N] {
     let mut it = buf.chunks_exact_mut(len);
@@ -242,7 +242,7 @@ crate::cpu::avx2_dispatch! {
         for (k, yk) in y.chunks_exact_mut(t.h * t.w).enumerate() {
             for i in i0..i1 {
                 let off = k * tc + (i - i0) * tw;
-                // P[a][q] (a row of M, transformed), then Y[q][p].
+                // P[a][q] (row a of M, transformed), then Y[p][q], stored q-major.
                 for a in 0..4 {
                     let src = std::array::from_fn(|b| &m[(4 * a + b) * t.co * tc + off..][..tw]);
                     at(rows(&mut pb[2 * a * tw..], tw), src);
@@ -340,7 +340,8 @@ impl<T: Real> Bufs<T> {
         Bufs {
             v: vec![T::zero(); 16 * t.ci * tc],
             m: vec![T::zero(); 16 * t.co * tc],
-            rows: vec![T::zero(); 24 * (t.tw + 1)],
+            // The most a transform takes: input_adjoint's 20 streams of tw.
+            rows: vec![T::zero(); 20 * (t.tw + 1)],
             pad: vec![T::zero(); if pad { t.ci * t.pad_plane() } else { 0 }],
         }
     }
@@ -361,19 +362,9 @@ fn fwd_image<T: Real>(t: &Tiles, u: &[T], x: &[T], y: &mut [T], s: &mut Bufs<T>,
     }
 }
 
-/// dU += dM V^T (into `du`, this image's own) and dX = the adjoint input transform of U^T dM.
-#[allow(clippy::too_many_arguments)]
-fn bwd_image<T: Real>(
-    t: &Tiles,
-    need: Need,
-    u: &[T],
-    x: &[T],
-    dy: &[T],
-    dx: &mut [T],
-    du: &mut [T],
-    s: &mut Bufs<T>,
-    par: Parallelism,
-) {
+/// This image's dU = dM V^T (in `io.dw`) and dX = the adjoint input transform of U^T dM.
+fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs<T>, par: Parallelism) {
+    let BwdIo { x, dy, dx, dw: du } = io;
     s.pad.fill(T::zero());
     for chunk in t.chunks() {
         let tc = (chunk.1 - chunk.0) * t.tw;
@@ -423,18 +414,10 @@ pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], w: &[T]) -> Vec<T> {
     y
 }
 
-/// dX (into `dx`, zeroed) and dW (into `dw`) of [`forward`]. Each image's dU is kept
+/// dX (into `dx`, overwritten) and dW (into `dw`) of [`forward`]. Each image's dU is kept
 /// apart and they are summed in image order, so that dW does not depend on the threads.
-pub(super) fn backward<T: Real>(
-    g: &Geom,
-    t: Tiles,
-    need: Need,
-    w: &[T],
-    x: &[T],
-    dy: &[T],
-    dx: &mut [T],
-    dw: &mut [T],
-) {
+pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: BwdIo<T>) {
+    let BwdIo { x, dy, dx, dw } = io;
     let u = weights(w, t.co, t.ci);
     let (par, nu) = (g.par(), if need.dw { 16 * t.co * t.ci } else { 0 });
     let mut du: Vec<Vec<T>> = (0..g.b).map(|_| vec![T::zero(); nu]).collect();
@@ -443,13 +426,11 @@ pub(super) fn backward<T: Real>(
         .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
         .for_each_init(
             || Bufs::new(&t, need.dx),
-            |s, ((dxb, dub), (xb, dyb))| bwd_image(&t, need, &u, xb, dyb, dxb, dub, s, par),
+            |s, ((dx, dw), (x, dy))| bwd_image(&t, need, &u, BwdIo { x, dy, dx, dw }, s, par),
         );
     if need.dw {
         let mut sum = vec![T::zero(); nu];
-        for part in &du {
-            add_into(&mut sum, part);
-        }
+        super::sum_in_order(&du, &mut sum);
         dw.copy_from_slice(&weights_adj(&sum, t.co, t.ci));
     }
 }
@@ -481,7 +462,15 @@ mod tests {
                 let t = Tiles { rows, ..all };
                 let y = forward(&g, t, &xs, &ws);
                 let (mut dx, mut dw) = (vec![0f64; xs.len()], vec![0f64; ws.len()]);
-                backward(&g, t, Need { dx: true, dw: true }, &ws, &xs, &cot, &mut dx, &mut dw);
+                let (xv, dy) = (&xs[..], &cot[..]);
+                backward(&g, t, Need { dx: true, dw: true }, &ws, BwdIo { x: xv, dy, dx: &mut dx, dw: &mut dw });
+                // Each gradient alone (the first layer needs no dX) is the same.
+                for need in [Need { dx: true, dw: false }, Need { dx: false, dw: true }] {
+                    let (mut dx1, mut dw1) = (vec![0f64; xs.len()], vec![0f64; ws.len()]);
+                    backward(&g, t, need, &ws, BwdIo { x: xv, dy, dx: &mut dx1, dw: &mut dw1 });
+                    assert!(!need.dx || dx1 == dx, "case {i}: dX alone");
+                    assert!(!need.dw || dw1 == dw, "case {i}: dW alone");
+                }
                 let dev = &candle_core::Device::Cpu;
                 let got = [
                     Tensor::from_vec(y, Shape::from((b, co, h, w)), dev).unwrap(),
