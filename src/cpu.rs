@@ -5,7 +5,7 @@
 //! latter only the instruction set changes: Rust never contracts a * b + c into an FMA, so
 //! both versions compute the same bits. Check the AVX2 code of a select loop for masked
 //! stores (`vmaskmovps`): they are microcoded on AMD Zen, and a gather-max so compiled ran
-//! 3x slower than its SSE2 version.
+//! 3x slower than its SSE2 version (it now uses explicit AVX max and blend instead).
 
 /// The widest SIMD kernels this CPU runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -153,6 +153,10 @@ mod max_step {
                 return avx2(b, a, x, w);
             }
         }
+        scalar(b, a, x, w)
+    }
+
+    fn scalar<T: Real>(b: &mut [T], a: Option<&mut [u32]>, x: &[T], w: u32) {
         match a {
             None => b.iter_mut().zip(x).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv }),
             Some(a) => {
@@ -180,9 +184,7 @@ mod max_step {
                         _mm256_storeu_ps(bp, _mm256_max_ps(xv, _mm256_loadu_ps(bp)));
                     }
                 }
-                for l in n..b.len() {
-                    b[l] = if x[l] > b[l] { x[l] } else { b[l] };
-                }
+                scalar(&mut b[n..], None, &x[n..], w);
             }
             Some(a) => {
                 assert_eq!(a.len(), b.len(), "gather_max: argmax row length");
@@ -196,11 +198,7 @@ mod max_step {
                         _mm256_storeu_ps(ap, _mm256_blendv_ps(_mm256_loadu_ps(ap), wv, gt));
                     }
                 }
-                for l in n..b.len() {
-                    let gt = x[l] > b[l];
-                    b[l] = if gt { x[l] } else { b[l] };
-                    a[l] = if gt { w } else { a[l] };
-                }
+                scalar(&mut b[n..], Some(&mut a[n..]), &x[n..], w);
             }
         }
     }

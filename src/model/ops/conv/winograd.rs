@@ -39,9 +39,12 @@ impl Tiles {
         Tiles { ci: g.ci, co: g.co, h: g.h, w: g.w, th, tw, rows }
     }
 
-    fn chunks(&self) -> impl Iterator<Item = (usize, usize)> {
-        let (rows, th) = (self.rows, self.th);
-        (0..th).step_by(rows).map(move |i0| (i0, (i0 + rows).min(th)))
+    fn chunks(&self) -> impl Iterator<Item = Chunk> {
+        let (rows, th, tw) = (self.rows, self.th, self.tw);
+        (0..th).step_by(rows).map(move |i0| {
+            let i1 = (i0 + rows).min(th);
+            Chunk { i0, i1, tw, tiles: (i1 - i0) * tw }
+        })
     }
 
     fn chunk_tiles(&self) -> usize {
@@ -51,6 +54,22 @@ impl Tiles {
     /// Elements of one deinterleaved padded plane: 2 th + 2 rows of even and odd columns.
     fn pad_plane(&self) -> usize {
         (2 * self.th + 2) * 2 * (self.tw + 1)
+    }
+}
+
+/// Tile rows i0..i1 of an image: `tiles` tiles, row-major.
+#[derive(Clone, Copy)]
+struct Chunk {
+    i0: usize,
+    i1: usize,
+    tw: usize,
+    tiles: usize,
+}
+
+impl Chunk {
+    /// Where channel k's tile row i starts in a transformed plane [channels][tiles].
+    fn at(&self, k: usize, i: usize) -> usize {
+        k * self.tiles + (i - self.i0) * self.tw
     }
 }
 
@@ -148,11 +167,11 @@ fn at_adj<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], [y0, y1]: [&[T]; 2]) {
     o3.iter_mut().zip(y1).for_each(|(d, &x)| *d = -x);
 }
 
-/// a[k], b[k] = x[2k], x[2k + 1], zero past the end of x. Whole pairs first, apart from
-/// an odd last value, so that the loop vectorises.
+/// a[k], b[k] = x[2k], x[2k + 1], zero past the end of x (all zero for a row outside the
+/// image, None). Whole pairs first, apart from an odd last value, so that the loop vectorises.
 #[inline(always)]
-fn split_pairs<T: Real>(x: &[T], a: &mut [T], b: &mut [T]) {
-    let (pairs, odd) = x.split_at(x.len() & !1);
+fn split_pairs<T: Real>(x: Option<&[T]>, a: &mut [T], b: &mut [T]) {
+    let (pairs, odd) = x.map_or((&[][..], &[][..]), |x| x.split_at(x.len() & !1));
     let mut n = pairs.len() / 2;
     for ((p, a), b) in pairs.chunks_exact(2).zip(&mut a[..n]).zip(&mut b[..n]) {
         *a = p[0];
@@ -198,32 +217,24 @@ fn planes<T>(buf: &mut [T], plane: usize, first: usize, step: usize, off: usize,
 
 crate::cpu::avx2_dispatch! {
     /// V[ξ][c][t] = (B^T d B)[ξ] of the 4x4 padded input patch d of every tile t of tile rows
-    /// i0..i1 (t counted from i0's first tile) and channel c.
-    fn input_transform<T: Real>(t: &Tiles, x: &[T], chunk: (usize, usize), v: &mut [T], buf: &mut [T]) {
-        let ((i0, i1), tw) = (chunk, t.tw);
-        let tc = (i1 - i0) * tw;
+    /// ch.i0..ch.i1 (t counted from the chunk's first tile) and channel c.
+    fn input_transform<T: Real>(t: &Tiles, x: &[T], ch: Chunk, v: &mut [T], buf: &mut [T]) {
+        let (tw, tc) = (t.tw, ch.tiles);
         let (eo, rt) = buf.split_at_mut(2 * (tw + 1));
         let rt = &mut rt[..16 * tw];
         for (c, xc) in x.chunks_exact(t.h * t.w).enumerate() {
-            for i in i0..i1 {
+            for i in ch.i0..ch.i1 {
                 // Slot pr % 4 of `rt` holds R[pr][b], the row transform of padded row pr
                 // (input row pr - 1); a tile row shares two rows with the one before.
-                let first = if i == i0 { 2 * i } else { 2 * i + 2 };
+                let first = if i == ch.i0 { 2 * i } else { 2 * i + 2 };
                 for pr in first..2 * i + 4 {
                     let (e, o) = eo.split_at_mut(tw + 1);
-                    match pr.checked_sub(1).filter(|&y| y < t.h) {
-                        Some(y) => {
-                            e[0] = T::zero();
-                            split_pairs(&xc[y * t.w..(y + 1) * t.w], o, &mut e[1..]);
-                        }
-                        None => {
-                            e.fill(T::zero());
-                            o.fill(T::zero());
-                        }
-                    }
+                    e[0] = T::zero();
+                    let row = pr.checked_sub(1).filter(|&y| y < t.h).map(|y| &xc[y * t.w..(y + 1) * t.w]);
+                    split_pairs(row, o, &mut e[1..]);
                     bt(rows(&mut rt[4 * (pr % 4) * tw..], tw), [&e[..tw], &o[..tw], &e[1..], &o[1..]]);
                 }
-                let off = c * tc + (i - i0) * tw;
+                let off = ch.at(c, i);
                 for b in 0..4 {
                     let src = std::array::from_fn(|r| &rt[(4 * ((2 * i + r) % 4) + b) * tw..][..tw]);
                     bt(planes(v, t.ci * tc, b, 4, off, tw), src);
@@ -234,14 +245,13 @@ crate::cpu::avx2_dispatch! {
 }
 
 crate::cpu::avx2_dispatch! {
-    /// y[k] for tile rows i0..i1 from M[ξ][k][t]: each tile's A^T M A, cut at the image edge.
-    fn output_transform<T: Real>(t: &Tiles, m: &[T], chunk: (usize, usize), y: &mut [T], buf: &mut [T]) {
-        let ((i0, i1), tw) = (chunk, t.tw);
-        let tc = (i1 - i0) * tw;
+    /// y[k] for the tile rows of `ch` from M[ξ][k][t]: each tile's A^T M A, cut at the image edge.
+    fn output_transform<T: Real>(t: &Tiles, m: &[T], ch: Chunk, y: &mut [T], buf: &mut [T]) {
+        let (tw, tc) = (t.tw, ch.tiles);
         let (pb, yb) = buf.split_at_mut(8 * tw);
         for (k, yk) in y.chunks_exact_mut(t.h * t.w).enumerate() {
-            for i in i0..i1 {
-                let off = k * tc + (i - i0) * tw;
+            for i in ch.i0..ch.i1 {
+                let off = ch.at(k, i);
                 // P[a][q] (row a of M, transformed), then Y[p][q], stored q-major.
                 for a in 0..4 {
                     let src = std::array::from_fn(|b| &m[(4 * a + b) * t.co * tc + off..][..tw]);
@@ -263,28 +273,22 @@ crate::cpu::avx2_dispatch! {
 }
 
 crate::cpu::avx2_dispatch! {
-    /// dM[ξ][k][t] = (A dY A^T)[ξ] of every tile of tile rows i0..i1: the adjoint of
+    /// dM[ξ][k][t] = (A dY A^T)[ξ] of every tile of `ch`: the adjoint of
     /// [`output_transform`].
-    fn output_adjoint<T: Real>(t: &Tiles, dy: &[T], chunk: (usize, usize), dm: &mut [T], buf: &mut [T]) {
-        let ((i0, i1), tw) = (chunk, t.tw);
-        let tc = (i1 - i0) * tw;
+    fn output_adjoint<T: Real>(t: &Tiles, dy: &[T], ch: Chunk, dm: &mut [T], buf: &mut [T]) {
+        let (tw, tc) = (t.tw, ch.tiles);
         let (yb, qb) = buf.split_at_mut(4 * tw);
         let qb = &mut qb[..8 * tw];
         for (k, dyk) in dy.chunks_exact(t.h * t.w).enumerate() {
-            for i in i0..i1 {
+            for i in ch.i0..ch.i1 {
                 // Q[p][b]: output row 2i + p's even and odd columns, transformed.
                 for p in 0..2 {
                     let (ye, yo) = yb[2 * p * tw..(2 * p + 2) * tw].split_at_mut(tw);
-                    match 2 * i + p {
-                        oy if oy < t.h => split_pairs(&dyk[oy * t.w..(oy + 1) * t.w], ye, yo),
-                        _ => {
-                            ye.fill(T::zero());
-                            yo.fill(T::zero());
-                        }
-                    }
+                    let oy = 2 * i + p;
+                    split_pairs((oy < t.h).then(|| &dyk[oy * t.w..(oy + 1) * t.w]), ye, yo);
                     at_adj(rows(&mut qb[4 * p * tw..], tw), [&*ye, &*yo]);
                 }
-                let off = k * tc + (i - i0) * tw;
+                let off = ch.at(k, i);
                 for b in 0..4 {
                     let src = [&qb[b * tw..][..tw], &qb[(4 + b) * tw..][..tw]];
                     at_adj(planes(dm, t.co * tc, b, 4, off, tw), src);
@@ -298,14 +302,13 @@ crate::cpu::avx2_dispatch! {
     /// Adds each tile's B dV B^T to its patch of the padded gradient planes (deinterleaved:
     /// every padded row as its even then its odd columns, `tw + 1` each): the adjoint of
     /// [`input_transform`].
-    fn input_adjoint<T: Real>(t: &Tiles, dv: &[T], chunk: (usize, usize), pad: &mut [T], buf: &mut [T]) {
-        let ((i0, i1), tw) = (chunk, t.tw);
-        let tc = (i1 - i0) * tw;
+    fn input_adjoint<T: Real>(t: &Tiles, dv: &[T], ch: Chunk, pad: &mut [T], buf: &mut [T]) {
+        let (tw, tc) = (t.tw, ch.tiles);
         let (wb, db) = buf.split_at_mut(16 * tw);
         let db = &mut db[..4 * tw];
         for (c, pc) in pad.chunks_exact_mut(t.pad_plane()).enumerate() {
-            for i in i0..i1 {
-                let off = c * tc + (i - i0) * tw;
+            for i in ch.i0..ch.i1 {
+                let off = ch.at(c, i);
                 // W[r][b] = column b of the tile's B dV, then each row r's (B dV B^T)[r].
                 for b in 0..4 {
                     let src = std::array::from_fn(|a| &dv[(4 * a + b) * t.ci * tc + off..][..tw]);
@@ -348,17 +351,17 @@ impl<T: Real> Bufs<T> {
 }
 
 fn fwd_image<T: Real>(t: &Tiles, u: &[T], x: &[T], y: &mut [T], s: &mut Bufs<T>, par: Parallelism) {
-    for chunk in t.chunks() {
-        let tc = (chunk.1 - chunk.0) * t.tw;
+    for ch in t.chunks() {
+        let tc = ch.tiles;
         let (v, m) = (&mut s.v[..16 * t.ci * tc], &mut s.m[..16 * t.co * tc]);
-        input_transform(t, x, chunk, v, &mut s.rows);
+        input_transform(t, x, ch, v, &mut s.rows);
         for ((mx, vx), ux) in
             m.chunks_exact_mut(t.co * tc).zip(v.chunks_exact(t.ci * tc)).zip(u.chunks_exact(t.co * t.ci))
         {
             let (a, b) = (Mat { data: ux, rs: t.ci, cs: 1 }, Mat { data: vx, rs: tc, cs: 1 });
             gemm_into(mx, tc, false, a, b, (t.co, tc, t.ci), par);
         }
-        output_transform(t, m, chunk, y, &mut s.rows);
+        output_transform(t, m, ch, y, &mut s.rows);
     }
 }
 
@@ -366,12 +369,12 @@ fn fwd_image<T: Real>(t: &Tiles, u: &[T], x: &[T], y: &mut [T], s: &mut Bufs<T>,
 fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs<T>, par: Parallelism) {
     let BwdIo { x, dy, dx, dw: du } = io;
     s.pad.fill(T::zero());
-    for chunk in t.chunks() {
-        let tc = (chunk.1 - chunk.0) * t.tw;
+    for ch in t.chunks() {
+        let tc = ch.tiles;
         let (v, dm) = (&mut s.v[..16 * t.ci * tc], &mut s.m[..16 * t.co * tc]);
-        output_adjoint(t, dy, chunk, dm, &mut s.rows);
+        output_adjoint(t, dy, ch, dm, &mut s.rows);
         if need.dw {
-            input_transform(t, x, chunk, v, &mut s.rows);
+            input_transform(t, x, ch, v, &mut s.rows);
             for ((dux, dmx), vx) in
                 du.chunks_exact_mut(t.co * t.ci).zip(dm.chunks_exact(t.co * tc)).zip(v.chunks_exact(t.ci * tc))
             {
@@ -387,7 +390,7 @@ fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs
                 let (a, b) = (Mat { data: ux, rs: 1, cs: t.ci }, Mat { data: dmx, rs: tc, cs: 1 });
                 gemm_into(dvx, tc, false, a, b, (t.ci, tc, t.co), par);
             }
-            input_adjoint(t, v, chunk, &mut s.pad, &mut s.rows);
+            input_adjoint(t, v, ch, &mut s.pad, &mut s.rows);
         }
     }
     if need.dx {
