@@ -12,11 +12,15 @@ use arrow::datatypes::{ArrowPrimitiveType, Float32Type, Float64Type, Int32Type, 
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_writer::{compute_leaves, ArrowColumnWriter, ArrowRowGroupWriterFactory};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::writer::SerializedFileWriter;
 use std::path::Path;
 use std::sync::Arc;
+
+mod index_list;
+use index_list::IndexColumn;
 
 #[derive(Default)]
 pub struct TableBuilder {
@@ -93,30 +97,24 @@ fn pq_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::Parquet { path: path.to_owned(), reason: e.to_string() }
 }
 
-fn props(schema: &Schema, row_group: usize) -> WriterProperties {
+fn props(schema: &Schema) -> WriterProperties {
     let mut b = WriterProperties::builder()
-        // Level 1: the shards' bulk (coordinates, indices) gains little from higher levels,
-        // and compression is on prepare's critical path.
+        // Level 1: the shards' bulk (coordinates) gains little from higher levels, and
+        // compression is on prepare's critical path.
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")))
-        .set_max_row_group_row_count(Some(row_group.max(1)))
         // Point coordinates and indices are nearly all distinct: dictionaries only cost time.
         .set_dictionary_enabled(false);
     for f in schema.fields() {
         if let DataType::List(item) = f.data_type() {
             let path =
                 parquet::schema::types::ColumnPath::new(vec![f.name().clone(), "list".into(), item.name().clone()]);
-            // Min/max of a list of coordinates or ids helps no query and costs a pass.
-            b = b.set_column_statistics_enabled(path.clone(), EnabledStatistics::None);
-            if item.data_type() == &DataType::Int32 {
-                // Index lists (neighbour tables) hold nearby ids: delta bit-packing halves
-                // them, and zstd on top saved only ~20 % more for 40 % of the write time.
-                b = b
-                    .set_column_encoding(path.clone(), parquet::basic::Encoding::DELTA_BINARY_PACKED)
-                    .set_column_compression(path, Compression::UNCOMPRESSED);
-            }
+            // Min/max of a list of coordinates helps no query and costs a pass.
+            b = b.set_column_statistics_enabled(path, EnabledStatistics::None);
         }
     }
-    b.build()
+    let mut props = b.build();
+    parquet::arrow::add_encoded_arrow_schema_to_metadata(schema, &mut props);
+    props
 }
 
 /// Writes one table (zstd level 1, row groups of `row_group` rows) through a temporary file.
@@ -169,11 +167,25 @@ impl<T> RecordWriter<T> {
 
 /// A Parquet file written batch by batch in row groups of at most `row_group` rows, also
 /// ended by `flush` (memory stays that of a group), under a temporary name until `finish`
-/// renames it into place.
+/// renames it into place. list<int32> columns (index lists: nearby ids) are delta
+/// bit-packed by [`IndexColumn`], uncompressed (zstd on top saved only ~20 % more for 40 %
+/// of the write time); the others go through the parquet crate's Arrow column writers.
 pub struct StreamingWriter {
     path: std::path::PathBuf,
     tmp: std::path::PathBuf,
-    w: Option<ArrowWriter<HashedFile>>,
+    w: Option<SerializedFileWriter<HashedFile>>,
+    schema: arrow::datatypes::SchemaRef,
+    factory: ArrowRowGroupWriterFactory,
+    /// The row group in progress: a writer per column, and its row count.
+    group: Vec<ColumnSink>,
+    rows: usize,
+    groups: usize,
+    row_group: usize,
+}
+
+enum ColumnSink {
+    Arrow(ArrowColumnWriter),
+    Index(IndexColumn),
 }
 
 /// A file that hashes what is written to it, so that a finished shard's checksum needs
@@ -194,33 +206,108 @@ impl std::io::Write for HashedFile {
     }
 }
 
+fn is_index_list(t: &DataType) -> bool {
+    matches!(t, DataType::List(item) if item.data_type() == &DataType::Int32)
+}
+
 impl StreamingWriter {
     pub fn create(path: &Path, schema: arrow::datatypes::SchemaRef, row_group: usize) -> Result<Self> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
+        let props = Arc::new(props(&schema));
+        let parquet_schema =
+            parquet::arrow::ArrowSchemaConverter::new().convert(&schema).map_err(|e| pq_err(path, e))?;
+        // A column writer per field: our tables have no nested structs.
+        if parquet_schema.num_columns() != schema.fields().len() {
+            return Err(Error::Invalid(format!("{}: nested columns are not supported", path.display())));
+        }
         let tmp = crate::io::tmp_path(path);
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        let props = props(&schema, row_group);
         let sink = HashedFile { file, hash: Default::default() };
-        let w = ArrowWriter::try_new(sink, schema, Some(props)).map_err(|e| pq_err(path, e))?;
-        Ok(StreamingWriter { path: path.to_owned(), tmp, w: Some(w) })
+        let w =
+            SerializedFileWriter::new(sink, parquet_schema.root_schema_ptr(), props).map_err(|e| pq_err(path, e))?;
+        let factory = ArrowRowGroupWriterFactory::try_new(&w, schema.clone()).map_err(|e| pq_err(path, e))?;
+        Ok(StreamingWriter {
+            path: path.to_owned(),
+            tmp,
+            w: Some(w),
+            schema,
+            factory,
+            group: Vec::new(),
+            rows: 0,
+            groups: 0,
+            row_group: row_group.max(1),
+        })
+    }
+
+    fn start_group(&mut self) -> Result<()> {
+        let err = |e| pq_err(&self.path, e);
+        let arrow = self.factory.create_column_writers(self.groups).map_err(err)?;
+        let descr = self.w.as_ref().expect("not finished").schema_descr();
+        self.group = (arrow.into_iter().zip(self.schema.fields()).enumerate())
+            .map(|(i, (a, f))| {
+                Ok(match is_index_list(f.data_type()) {
+                    true => ColumnSink::Index(IndexColumn::new(descr.column(i)).map_err(err)?),
+                    false => ColumnSink::Arrow(a),
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(())
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
-        let w = self.w.as_mut().expect("not finished");
-        w.write(batch).map_err(|e| pq_err(&self.path, e))?;
-        start_writeback(&w.inner().file);
+        let mut at = 0;
+        while at < batch.num_rows() {
+            if self.rows == 0 {
+                self.start_group()?;
+            }
+            let part = batch.slice(at, (batch.num_rows() - at).min(self.row_group - self.rows));
+            for ((col, field), sink) in part.columns().iter().zip(self.schema.fields()).zip(&mut self.group) {
+                let err = |e| pq_err(&self.path, e);
+                match sink {
+                    ColumnSink::Index(c) => c.write(col.as_list::<i32>()).map_err(err)?,
+                    ColumnSink::Arrow(c) => {
+                        for leaf in compute_leaves(field, col).map_err(err)? {
+                            c.write(&leaf).map_err(err)?;
+                        }
+                    }
+                }
+            }
+            at += part.num_rows();
+            self.rows += part.num_rows();
+            if self.rows == self.row_group {
+                self.flush()?;
+            }
+        }
         Ok(())
     }
 
     /// Ends the row group in progress (a no-op when it is empty).
     pub fn flush(&mut self) -> Result<()> {
-        self.w.as_mut().expect("not finished").flush().map_err(|e| pq_err(&self.path, e))
+        if self.rows == 0 {
+            return Ok(());
+        }
+        let err = |e| pq_err(&self.path, e);
+        let w = self.w.as_mut().expect("not finished");
+        let mut rg = w.next_row_group().map_err(err)?;
+        for sink in std::mem::take(&mut self.group) {
+            match sink {
+                ColumnSink::Arrow(c) => c.close().and_then(|c| c.append_to_row_group(&mut rg)),
+                ColumnSink::Index(c) => c.close().and_then(|(chunk, close)| rg.append_column(&chunk, close)),
+            }
+            .map_err(err)?;
+        }
+        rg.close().map_err(err)?;
+        start_writeback(&w.inner().file);
+        self.groups += 1;
+        self.rows = 0;
+        Ok(())
     }
 
     /// Closes, syncs and renames the file; returns its size and [`crate::io::WordHasher`] hash.
     pub fn finish(mut self) -> Result<(u64, String)> {
+        self.flush()?;
         let sink = self.w.take().expect("not finished").into_inner().map_err(|e| pq_err(&self.path, e))?;
         sink.file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
         std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
@@ -404,6 +491,49 @@ mod tests {
         assert!(r.list::<Int32Type>("u").is_err());
         let err = r.i64("s").err().unwrap().to_string();
         assert!(err.contains("a.parquet") && err.contains("not int64"), "{err}");
+    }
+
+    #[test]
+    fn index_lists_round_trip_with_their_page_index() {
+        use parquet::arrow::arrow_reader::{ArrowReaderOptions, RowSelection, RowSelector};
+        let mut rng = crate::rng::Rng::new(3);
+        // Lengths around the 128-value block and 32-value miniblock edges; values small,
+        // constant, and over the whole i32 range (deltas wrap).
+        let lens = [0, 1, 2, 31, 32, 33, 127, 128, 129, 1000, 0, 5000];
+        let rows: Vec<Vec<i32>> = lens
+            .iter()
+            .enumerate()
+            .map(|(r, &n)| {
+                (0..n)
+                    .map(|i| match r % 3 {
+                        0 => rng.next_u64() as i32,
+                        1 => 42,
+                        _ => (i as i32 * 7) % 300 - 150,
+                    })
+                    .collect()
+            })
+            .collect();
+        let t = TableBuilder::new().i64("row", 0..rows.len() as i64).list_i32("idx", rows.clone()).finish().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.parquet");
+        // Row groups of 5: a partial last group.
+        write_table(&path, &t, 5).unwrap();
+        assert_eq!(read_table(&path).unwrap().list::<Int32Type>("idx").unwrap(), rows);
+        // The offset index locates each row's page: skip into the middle of a group.
+        let f = std::fs::File::open(&path).unwrap();
+        // Required: every column chunk, ours included, must carry its offset index.
+        let opts =
+            ArrowReaderOptions::new().with_offset_index_policy(parquet::file::metadata::PageIndexPolicy::Required);
+        let b = ParquetRecordBatchReaderBuilder::try_new_with_options(f, opts).unwrap();
+        let meta = b.metadata().clone();
+        let col = meta.row_group(0).column(1);
+        assert!(col.encodings().any(|e| e == parquet::basic::Encoding::DELTA_BINARY_PACKED));
+        let sel = RowSelection::from(vec![RowSelector::skip(7), RowSelector::select(2)]);
+        let batches: Vec<_> =
+            b.with_row_selection(sel).build().unwrap().collect::<std::result::Result<_, _>>().unwrap();
+        let got = batches[0].column(1).as_list::<i32>().value(0);
+        assert_eq!(got.as_primitive::<Int32Type>().values().to_vec(), rows[7]);
+        assert_eq!(batches[0].column(0).as_primitive::<arrow::datatypes::Int64Type>().value(1), 8);
     }
 
     #[test]
