@@ -103,7 +103,11 @@ pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f6
     // look-up vectorises.
     let mut ring = vec![[vec![0.0f32; pw], vec![0.0f32; pw], vec![0.0f32; pw]]; half.len()];
     let (mut bin, mut frac, mut ends) = (vec![0u32; pw], vec![0.0f32; pw], vec![[0.0f32; 2]; pw]);
-    let mut weigh_row = |py: usize, ring: &mut [[Vec<f32>; 3]]| {
+    let (mut sum, mut wsum) = (vec![0.0f32; w], vec![0.0f32; w]);
+    // Row py's weights are made just before the output row they complete needs them. In
+    // the loop, not in a closure: a closure is compiled once, for both versions of this
+    // function, without AVX2 (it ran on SSE2).
+    for py in 0..h + RADIUS {
         for (k, &(dy, dx, space)) in half.iter().enumerate() {
             // Anchors whose partner column stays inside the padded row.
             let (a0, a1) = ((-dx).max(0) as usize, (pw as isize - dx.max(0)) as usize);
@@ -124,13 +128,8 @@ pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f6
                 *wt = space * (l1 * f + l0 * (1.0 - f));
             }
         }
-    };
-    weigh_row(0, &mut ring);
-    weigh_row(1, &mut ring);
-    let (mut sum, mut wsum) = (vec![0.0f32; w], vec![0.0f32; w]);
-    for (y, dst) in out.chunks_exact_mut(w).enumerate() {
-        let py = y + RADIUS;
-        weigh_row(py, &mut ring);
+        let Some(y) = py.checked_sub(RADIUS) else { continue };
+        let dst = &mut out[y * w..][..w];
         let centre = &prow(py)[RADIUS..][..w];
         sum.fill(0.0);
         wsum.fill(0.0);
