@@ -13,12 +13,10 @@
 //! whose outcome the column order (or the +inf padding) already implies and those that cannot
 //! reach the wanted ranks; the test-only `derive_merge4` does that and a test checks that it
 //! reproduces the literal list below, which is spelled out so that the compiler keeps the 20
-//! values in registers. Everything runs on several pairs at once (SIMD lanes).
+//! values in registers. Everything runs on several pairs at once (SIMD lanes: 4, or 8 where
+//! the CPU has AVX2).
 
-use super::lanes::Lanes;
-
-/// Pairs of pixels per evaluation.
-const LANES: usize = 4;
+use super::lanes::{LaneOps, Lanes};
 /// An optimal 9-comparator sorting network for 5 values.
 const SORT5: [(usize, usize); 9] = [(0, 1), (3, 4), (2, 4), (2, 3), (0, 3), (0, 2), (1, 4), (1, 3), (1, 2)];
 /// Slots (`column * 5 + rank`) holding order statistics 7..=12 of four sorted columns after
@@ -26,7 +24,7 @@ const SORT5: [(usize, usize); 9] = [(0, 1), (3, 4), (2, 4), (2, 3), (0, 3), (0, 
 const RANK_SLOTS: [usize; 6] = [8, 5, 9, 12, 13, 14];
 
 #[inline(always)]
-fn exchange<const K: usize>(v: &mut [Lanes; K], lo: usize, hi: usize) {
+fn exchange<L: LaneOps, const K: usize>(v: &mut [L; K], lo: usize, hi: usize) {
     (v[lo], v[hi]) = (v[lo].min(v[hi]), v[lo].max(v[hi]));
 }
 
@@ -36,7 +34,7 @@ macro_rules! merge4_network {
         #[cfg(test)]
         const MERGE4: &[(usize, usize)] = &[$(($lo, $hi)),*];
         #[inline(always)]
-        fn merge4(v: &mut [Lanes; 20]) {
+        fn merge4<L: LaneOps>(v: &mut [L; 20]) {
             $(exchange(v, $lo, $hi);)*
         }
     };
@@ -98,7 +96,7 @@ merge4_network!(
 
 /// Median of a window made of the shared columns (after `merge4`) and one more sorted column.
 #[inline(always)]
-fn median_with(ranks: &[Lanes; 6], extra: &[Lanes; 5]) -> Lanes {
+fn median_with<L: LaneOps>(ranks: &[L; 6], extra: &[L; 5]) -> L {
     let mut m = ranks[5];
     for i in 0..5 {
         m = m.min(ranks[4 - i].max(extra[i]));
@@ -108,23 +106,44 @@ fn median_with(ranks: &[Lanes; 6], extra: &[Lanes; 5]) -> Lanes {
 
 /// `cv::medianBlur(src, 5)` for a row-major float image of width `w`.
 pub(crate) fn median5(src: &[f32], w: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { median5_avx2(src, w, out) };
+    }
+    median5_in::<Lanes>(src, w, out)
+}
+
+/// [`median5`] on eight lanes: twice the pairs per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn median5_avx2(src: &[f32], w: usize, out: &mut [f32]) {
+    median5_in::<super::lanes::Lanes8>(src, w, out)
+}
+
+/// [`median5`] on `L`'s lanes (at most 8).
+#[inline(always)]
+fn median5_in<L: LaneOps>(src: &[f32], w: usize, out: &mut [f32]) {
+    const MAX_LANES: usize = 8;
+    let lanes = L::N;
+    debug_assert!(lanes <= MAX_LANES);
     let h = src.len() / w;
     let pairs = w.div_ceil(2);
-    // Pair chunks read up to index k + 2 + LANES - 1 of the even/odd halves.
-    let half = pairs.next_multiple_of(LANES) + LANES;
+    // Pair chunks read up to index k + 2 + lanes - 1 of the even/odd halves.
+    let half = pairs.next_multiple_of(lanes) + lanes;
     // cols[r][2 + x]: r-th smallest of column x over rows y-2..=y+2 (clamped), edge-padded;
     // even/odd: its even and odd positions, so that pair k reads index k + offset.
     let mut cols = vec![vec![0.0f32; 2 * half]; 5];
     let (mut even, mut odd) = (vec![vec![0.0f32; half]; 5], vec![vec![0.0f32; half]; 5]);
-    let mut tail = [0.0f32; 2 * LANES];
+    let mut tail = [0.0f32; 2 * MAX_LANES];
     for (y, dst) in out.chunks_exact_mut(w).enumerate() {
         for (r, col) in cols.iter_mut().enumerate() {
             let yy = (y + r).saturating_sub(2).min(h - 1);
             col[2..w + 2].copy_from_slice(&src[yy * w..(yy + 1) * w]);
         }
         // Sorting the stale padding too is harmless: it is overwritten next.
-        for x in (0..2 * half).step_by(LANES) {
-            let mut v: [Lanes; 5] = std::array::from_fn(|r| Lanes::load(&cols[r], x));
+        for x in (0..2 * half).step_by(lanes) {
+            let mut v: [L; 5] = std::array::from_fn(|r| L::load(&cols[r], x));
             for (lo, hi) in SORT5 {
                 exchange(&mut v, lo, hi);
             }
@@ -136,35 +155,35 @@ pub(crate) fn median5(src: &[f32], w: usize, out: &mut [f32]) {
             let (first, last) = (col[2], col[w + 1]);
             col[..2].fill(first);
             col[w + 2..].fill(last);
-            for m in (0..half).step_by(LANES) {
-                let (e, o) = Lanes::deinterleave(Lanes::load(col, 2 * m), Lanes::load(col, 2 * m + LANES));
+            for m in (0..half).step_by(lanes) {
+                let (e, o) = L::deinterleave(L::load(col, 2 * m), L::load(col, 2 * m + lanes));
                 e.store(ev, m);
                 o.store(od, m);
             }
         }
         let ev: [&[f32]; 5] = std::array::from_fn(|r| &even[r][..]);
         let od: [&[f32]; 5] = std::array::from_fn(|r| &odd[r][..]);
-        for k0 in (0..pairs).step_by(LANES) {
+        for k0 in (0..pairs).step_by(lanes) {
             // Pair k covers padded columns 2k..2k+5; 2k+1..2k+4 are shared.
-            let mut v = [Lanes::load(&[0.0; LANES], 0); 20];
+            let mut v = [L::load(&[0.0; MAX_LANES], 0); 20];
             for r in 0..5 {
-                v[r] = Lanes::load(od[r], k0);
-                v[5 + r] = Lanes::load(ev[r], k0 + 1);
-                v[10 + r] = Lanes::load(od[r], k0 + 1);
-                v[15 + r] = Lanes::load(ev[r], k0 + 2);
+                v[r] = L::load(od[r], k0);
+                v[5 + r] = L::load(ev[r], k0 + 1);
+                v[10 + r] = L::load(od[r], k0 + 1);
+                v[15 + r] = L::load(ev[r], k0 + 2);
             }
             merge4(&mut v);
             let ranks = RANK_SLOTS.map(|s| v[s]);
-            let left = median_with(&ranks, &std::array::from_fn(|r| Lanes::load(ev[r], k0)));
-            let right = median_with(&ranks, &std::array::from_fn(|r| Lanes::load(od[r], k0 + 2)));
-            let (lo, hi) = Lanes::interleave(left, right);
+            let left = median_with(&ranks, &std::array::from_fn(|r| L::load(ev[r], k0)));
+            let right = median_with(&ranks, &std::array::from_fn(|r| L::load(od[r], k0 + 2)));
+            let (lo, hi) = L::interleave(left, right);
             let x0 = 2 * k0;
-            if x0 + 2 * LANES <= w {
+            if x0 + 2 * lanes <= w {
                 lo.store(dst, x0);
-                hi.store(dst, x0 + LANES);
+                hi.store(dst, x0 + lanes);
             } else {
                 lo.store(&mut tail, 0);
-                hi.store(&mut tail, LANES);
+                hi.store(&mut tail, lanes);
                 dst[x0..].copy_from_slice(&tail[..w - x0]);
             }
         }
@@ -348,6 +367,7 @@ mod tests {
         }
     }
 
+    /// The dispatched version: 8 lanes on a machine with AVX2.
     fn median(src: &[f32], w: usize) -> Vec<f32> {
         let mut out = vec![0.0; src.len()];
         median5(src, w, &mut out);
@@ -384,9 +404,14 @@ mod tests {
 
     #[test]
     fn matches_brute_force_with_replicated_border() {
-        for (w, h) in [(37, 9), (1, 4), (2, 2), (8, 5), (70, 3)] {
+        // Widths around both lane counts' chunk of 8 and 16 pixels, to exercise the tails.
+        for (w, h) in [(37, 9), (1, 4), (2, 2), (8, 5), (70, 3), (15, 4), (16, 3), (17, 6), (33, 2)] {
             let src: Vec<f32> = (0..w * h).map(|i| ((i * 2654435761usize) % 1000) as f32 * 0.01 - 2.0).collect();
-            assert_eq!(median(&src, w), brute_median(&src, w), "{w}x{h}");
+            let want = brute_median(&src, w);
+            assert_eq!(median(&src, w), want, "{w}x{h}");
+            let mut four = vec![0.0; src.len()];
+            median5_in::<Lanes>(&src, w, &mut four);
+            assert_eq!(four, want, "{w}x{h}, 4 lanes");
         }
     }
 }
