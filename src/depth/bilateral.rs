@@ -105,8 +105,8 @@ pub(crate) fn bilateral(src: &[f32], w: usize, sigma_color: f64, sigma_space: f6
     let (mut bin, mut frac, mut ends) = (vec![0u32; pw], vec![0.0f32; pw], vec![[0.0f32; 2]; pw]);
     let (mut sum, mut wsum) = (vec![0.0f32; w], vec![0.0f32; w]);
     // Row py's weights are made just before the output row they complete needs them. In
-    // the loop, not in a closure: a closure is compiled once, for both versions of this
-    // function, without AVX2 (it ran on SSE2).
+    // the loop, not in a closure: this one, called three times, was not inlined and so was
+    // compiled once, without AVX2, for both versions of this function (it ran on SSE2).
     for py in 0..h + RADIUS {
         for (k, &(dy, dx, space)) in half.iter().enumerate() {
             // Anchors whose partner column stays inside the padded row.

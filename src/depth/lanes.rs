@@ -73,7 +73,9 @@ mod imp {
 
     /// Eight lanes in an AVX register. Its operations are AVX and AVX2 instructions, so it
     /// is used only in functions compiled with AVX2 that run after the CPU was checked for
-    /// it (the median's AVX2 version); the methods are inlined into those.
+    /// it (the median's AVX2 version); the methods are inlined into those. The methods are
+    /// safe to call, so that rule is kept by visibility: `lanes` is private to `depth`, and
+    /// `median5_avx2` is the type's only user there.
     #[derive(Clone, Copy)]
     pub(crate) struct Lanes8(__m256);
 

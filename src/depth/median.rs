@@ -147,8 +147,8 @@ fn median5_in<L: LaneOps>(src: &[f32], w: usize, out: &mut [f32]) {
             for (lo, hi) in SORT5 {
                 exchange(&mut v, lo, hi);
             }
-            for (col, lanes) in cols.iter_mut().zip(v) {
-                lanes.store(col, x);
+            for (col, l) in cols.iter_mut().zip(v) {
+                l.store(col, x);
             }
         }
         for ((col, ev), od) in cols.iter_mut().zip(even.iter_mut()).zip(odd.iter_mut()) {

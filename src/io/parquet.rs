@@ -102,7 +102,7 @@ fn props(schema: &Schema) -> WriterProperties {
         // Level 1: the shards' bulk (coordinates) gains little from higher levels, and
         // compression is on prepare's critical path.
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid level")))
-        // Point coordinates and indices are nearly all distinct: dictionaries only cost time.
+        // Point coordinates are nearly all distinct: dictionaries only cost time.
         .set_dictionary_enabled(false);
     for f in schema.fields() {
         if let DataType::List(item) = f.data_type() {
@@ -225,9 +225,13 @@ impl StreamingWriter {
         let tmp = crate::io::tmp_path(path);
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let sink = HashedFile { file, hash: Default::default() };
-        let w =
-            SerializedFileWriter::new(sink, parquet_schema.root_schema_ptr(), props).map_err(|e| pq_err(path, e))?;
-        let factory = ArrowRowGroupWriterFactory::try_new(&w, schema.clone()).map_err(|e| pq_err(path, e))?;
+        let made = SerializedFileWriter::new(sink, parquet_schema.root_schema_ptr(), props)
+            .and_then(|w| Ok((ArrowRowGroupWriterFactory::try_new(&w, schema.clone())?, w)));
+        let (factory, w) = made.map_err(|e| {
+            // Nothing half-written stays behind (the error itself is returned).
+            let _ = std::fs::remove_file(&tmp);
+            pq_err(path, e)
+        })?;
         Ok(StreamingWriter {
             path: path.to_owned(),
             tmp,
@@ -247,6 +251,7 @@ impl StreamingWriter {
         let descr = self.w.as_ref().expect("not finished").schema_descr();
         self.group = (arrow.into_iter().zip(self.schema.fields()).enumerate())
             .map(|(i, (a, f))| {
+                // An index column's Arrow writer is made (the factory makes all) but not used.
                 Ok(match is_index_list(f.data_type()) {
                     true => ColumnSink::Index(IndexColumn::new(descr.column(i)).map_err(err)?),
                     false => ColumnSink::Arrow(a),
@@ -257,6 +262,9 @@ impl StreamingWriter {
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        if batch.schema().fields() != self.schema.fields() {
+            return Err(Error::Invalid(format!("{}: a batch of another schema than the file's", self.path.display())));
+        }
         let mut at = 0;
         while at < batch.num_rows() {
             if self.rows == 0 {
@@ -266,6 +274,7 @@ impl StreamingWriter {
             for ((col, field), sink) in part.columns().iter().zip(self.schema.fields()).zip(&mut self.group) {
                 let err = |e| pq_err(&self.path, e);
                 match sink {
+                    // The schema check above makes this a list array.
                     ColumnSink::Index(c) => c.write(col.as_list::<i32>()).map_err(err)?,
                     ColumnSink::Arrow(c) => {
                         for leaf in compute_leaves(field, col).map_err(err)? {
@@ -308,10 +317,17 @@ impl StreamingWriter {
     /// Closes, syncs and renames the file; returns its size and [`crate::io::WordHasher`] hash.
     pub fn finish(mut self) -> Result<(u64, String)> {
         self.flush()?;
-        let sink = self.w.take().expect("not finished").into_inner().map_err(|e| pq_err(&self.path, e))?;
-        sink.file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        Ok(sink.hash.finish())
+        let w = self.w.take().expect("not finished");
+        let done = w.into_inner().map_err(|e| pq_err(&self.path, e)).and_then(|sink| {
+            sink.file.sync_all().map_err(|e| Error::io(&self.tmp, e))?;
+            std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+            Ok(sink.hash.finish())
+        });
+        if done.is_err() {
+            // As in `drop`: the temporary goes, the error is returned.
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        done
     }
 }
 
@@ -534,6 +550,14 @@ mod tests {
         let got = batches[0].column(1).as_list::<i32>().value(0);
         assert_eq!(got.as_primitive::<Int32Type>().values().to_vec(), rows[7]);
         assert_eq!(batches[0].column(0).as_primitive::<arrow::datatypes::Int64Type>().value(1), 8);
+        // A batch of another schema is refused, naming the file, and leaves no temporary.
+        let other_path = dir.path().join("u.parquet");
+        let mut w = StreamingWriter::create(&other_path, t.schema(), 5).unwrap();
+        let other = TableBuilder::new().i64("row", [1]).finish().unwrap();
+        let err = w.write(&other).unwrap_err().to_string();
+        assert!(err.contains("u.parquet") && err.contains("schema"), "{err}");
+        drop(w);
+        assert!(!crate::io::tmp_path(&other_path).exists() && !other_path.exists());
     }
 
     #[test]

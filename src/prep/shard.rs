@@ -57,8 +57,9 @@ pub fn to_batch(mut frames: Vec<PreparedFrame>) -> Result<RecordBatch> {
 }
 
 /// Appends frames to the shard `w` (created at `path` with the first frame), a batch per
-/// frame: its buffers move into the batch uncopied, and the writer's level and index
-/// buffers (a usize per value) hold one frame's values, reused and in cache, not a group's.
+/// frame: its buffers move into the batch uncopied, and the Arrow column writers' level
+/// and index buffers (a usize per value, for the float and colour lists) hold one frame's
+/// values, reused and in cache, not a group's.
 pub fn write_frames(
     w: &mut Option<StreamingWriter>,
     path: &std::path::Path,

@@ -116,8 +116,9 @@ fn rle_run(out: &mut Vec<u8>, count: usize, value: u8) {
 
 /// The thrift (compact protocol) header of a v1 data page of `size` uncompressed bytes:
 /// PageHeader { 1: type = DATA_PAGE, 2 and 3: sizes, 5: DataPageHeader { 1: num_values,
-/// 2: DELTA_BINARY_PACKED, 3 and 4: RLE levels } }. Written here so that the page body is
-/// not copied behind it.
+/// 2: DELTA_BINARY_PACKED, 3 and 4: RLE levels } }. Written here, apart from the body, so
+/// that bodies need not be concatenated behind their headers before the row group copies
+/// them into the file.
 fn page_header(out: &mut Vec<u8>, size: usize, num_values: usize) {
     const I32: u8 = 5;
     const STRUCT: u8 = 12;
@@ -236,17 +237,23 @@ impl IndexColumn {
         let items = list.values().as_primitive_opt::<arrow::datatypes::Int32Type>();
         let items =
             items.ok_or_else(|| ParquetError::General(format!("{}: items are not int32", self.descr.path())))?;
-        if list.null_count() > 0 || items.null_count() > 0 {
-            return Err(ParquetError::General(format!("{}: null lists or items are not written", self.descr.path())));
+        if list.null_count() > 0 {
+            return Err(ParquetError::General(format!("{}: null lists are not written", self.descr.path())));
         }
-        let (offsets, values) = (list.value_offsets(), items.values());
+        let offsets = list.value_offsets();
+        let (first, last) = (offsets[0] as usize, offsets[offsets.len() - 1] as usize);
+        // The rows' own items only: a sliced list keeps the whole child array.
+        if items.slice(first, last - first).null_count() > 0 {
+            return Err(ParquetError::General(format!("{}: null items are not written", self.descr.path())));
+        }
+        let values = items.values();
         for row in offsets.windows(2) {
-            self.write_row(&values[row[0] as usize..row[1] as usize]);
+            self.write_row(&values[row[0] as usize..row[1] as usize])?;
         }
         Ok(())
     }
 
-    fn write_row(&mut self, v: &[i32]) {
+    fn write_row(&mut self, v: &[i32]) -> Result<()> {
         let levels = v.len().max(1);
         let mut body = Vec::new();
         // v1 page: repetition then definition levels, each with a 4-byte length.
@@ -263,6 +270,14 @@ impl IndexColumn {
         let def = if v.is_empty() { 0 } else { self.item_def };
         section(&mut body, &[(levels, def)]);
         delta_binary_packed(v, &mut body);
+        // Page sizes are i32 in the format.
+        if i32::try_from(body.len() + 64).is_err() {
+            return Err(ParquetError::General(format!(
+                "{}: a row of {} values is over 2 GiB",
+                self.descr.path(),
+                v.len()
+            )));
+        }
         let mut header = Vec::with_capacity(32);
         page_header(&mut header, body.len(), levels);
         let size = header.len() + body.len();
@@ -275,6 +290,7 @@ impl IndexColumn {
         self.chunk.len += size as u64;
         self.levels += levels as i64;
         self.rows += 1;
+        Ok(())
     }
 
     /// The chunk and what the row group writer needs to splice it in.
