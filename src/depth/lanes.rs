@@ -181,7 +181,7 @@ mod tests {
     fn get<L: LaneOps>(l: L) -> Vec<u32> {
         let mut v = vec![0.0; L::N];
         l.store(&mut v, 0);
-        v.iter().map(|x| x.to_bits()).collect()
+        bits(&v)
     }
 
     fn bits(v: &[f32]) -> Vec<u32> {

@@ -179,7 +179,6 @@ pub struct StreamingWriter {
     /// The row group in progress: a writer per column, and its row count.
     group: Vec<ColumnSink>,
     rows: usize,
-    groups: usize,
     row_group: usize,
 }
 
@@ -240,15 +239,15 @@ impl StreamingWriter {
             factory,
             group: Vec::new(),
             rows: 0,
-            groups: 0,
             row_group: row_group.max(1),
         })
     }
 
     fn start_group(&mut self) -> Result<()> {
         let err = |e| pq_err(&self.path, e);
-        let arrow = self.factory.create_column_writers(self.groups).map_err(err)?;
-        let descr = self.w.as_ref().expect("not finished").schema_descr();
+        let w = self.w.as_ref().expect("not finished");
+        let arrow = self.factory.create_column_writers(w.flushed_row_groups().len()).map_err(err)?;
+        let descr = w.schema_descr();
         self.group = (arrow.into_iter().zip(self.schema.fields()).enumerate())
             .map(|(i, (a, f))| {
                 // An index column's Arrow writer is made (the factory makes all) but not used.
@@ -309,7 +308,6 @@ impl StreamingWriter {
         }
         rg.close().map_err(err)?;
         start_writeback(&w.inner().file);
-        self.groups += 1;
         self.rows = 0;
         Ok(())
     }

@@ -147,7 +147,7 @@ pub struct Pieces {
 
 impl Pieces {
     /// The bytes from `start` on, as pieces.
-    fn from(&self, start: u64) -> std::collections::VecDeque<Bytes> {
+    fn tail(&self, start: u64) -> std::collections::VecDeque<Bytes> {
         let mut skip = start as usize;
         let mut out = std::collections::VecDeque::new();
         for p in &self.pieces {
@@ -190,7 +190,7 @@ impl parquet::file::reader::Length for Pieces {
 impl parquet::file::reader::ChunkReader for Pieces {
     type T = PiecesReader;
     fn get_read(&self, start: u64) -> Result<PiecesReader> {
-        Ok(PiecesReader(self.from(start)))
+        Ok(PiecesReader(self.tail(start)))
     }
     fn get_bytes(&self, start: u64, length: usize) -> Result<Bytes> {
         let mut out = vec![0; length];
@@ -270,20 +270,20 @@ impl IndexColumn {
         let def = if v.is_empty() { 0 } else { self.item_def };
         section(&mut body, &[(levels, def)]);
         delta_binary_packed(v, &mut body);
-        // Page sizes are i32 in the format.
-        if i32::try_from(body.len() + 64).is_err() {
+        let mut header = Vec::with_capacity(32);
+        page_header(&mut header, body.len(), levels);
+        let size = header.len() + body.len();
+        // Page sizes are i32 in the format (the header's too, being smaller).
+        let Ok(page_size) = i32::try_from(size) else {
             return Err(ParquetError::General(format!(
                 "{}: a row of {} values is over 2 GiB",
                 self.descr.path(),
                 v.len()
             )));
-        }
-        let mut header = Vec::with_capacity(32);
-        page_header(&mut header, body.len(), levels);
-        let size = header.len() + body.len();
+        };
         self.pages.push(PageLocation {
             offset: self.chunk.len as i64,
-            compressed_page_size: size as i32,
+            compressed_page_size: page_size,
             first_row_index: self.rows,
         });
         self.chunk.pieces.extend([Bytes::from(header), Bytes::from(body)]);
