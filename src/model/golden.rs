@@ -86,10 +86,18 @@ pub fn run_case(weights: &Path, io: &TensorFile, io_path: &Path, bn: BnMode) -> 
 
 /// Correspondences and the alignment on our descriptors, replaying the recorded subsets:
 /// the matched pairs, `corr.weight` and `align.Rt` / `align.corr_loss`, added to the record.
-fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path) -> Result<()> {
+/// `prefix` names this BatchNorm mode's recorded tensors.
+///
+/// The recorded Rt is the fit of one subset (`align.best_seed`; the batch-statistics pass
+/// records no seed, so there it is the subset whose fit of ours is nearest): `align.Rt` is our
+/// fit of that subset. Which subset wins is not compared: with random weights some subsets
+/// are ill-conditioned (in mini48's batch-statistics pass a 4e-5 change of the weights turns
+/// one fit by about 10 degrees, and it becomes the best), so the winner is a matter of
+/// rounding. The selection itself (the first strict minimum) has its own unit test.
+fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path, prefix: &str) -> Result<()> {
     use crate::register::correspondences::correspondences;
     use crate::register::procrustes::weighted_procrustes;
-    use crate::register::ransac::{corr_loss, mean_weighted_residual, ransac_with_subsets};
+    use crate::register::ransac::{corr_loss, hypotheses};
     use crate::register::{depth_mask, matched_points};
     let f = rec.get("final.pcs_F").ok_or_else(|| Error::format(io_path, "the network recorded no features"))?;
     let err = to_err(io_path);
@@ -102,14 +110,26 @@ fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path)
     let sub = io.i64("align.subsets")?;
     let width = sub.shape.last().copied().unwrap_or(1);
     let subsets: Vec<Vec<usize>> = sub.data.chunks(width).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
-    let est = ransac_with_subsets(&p, &q, &w, &subsets, weighted_procrustes, mean_weighted_residual, None);
-    let rt: Vec<f32> = crate::geom::pose_3x4_row_major(&est.rt).iter().map(|&x| x as f32).collect();
+    let hyps = hypotheses(&p, &q, &w, &subsets, weighted_procrustes);
+    let row_major = |h: &crate::geom::Pose| crate::geom::pose_3x4_row_major(h).map(|x| x as f32);
+    let seed = match io.contains(&format!("{prefix}align.best_seed")) {
+        true => io.i64(&format!("{prefix}align.best_seed"))?.data[0] as usize,
+        false => {
+            let want = io.f64(&format!("{prefix}align.Rt"))?.data;
+            let off = |h: &crate::geom::Pose| {
+                row_major(h).iter().zip(&want).fold(0f64, |m, (&a, &b)| m.max((a as f64 - b).abs()))
+            };
+            (0..hyps.len()).min_by(|&a, &b| off(&hyps[a]).total_cmp(&off(&hyps[b]))).unwrap_or(0)
+        }
+    };
+    let fit =
+        hyps.get(seed).ok_or_else(|| Error::format(io_path, format!("{prefix}align.best_seed {seed} out of range")))?;
     let dev = candle_core::Device::Cpu;
     let pairs: Vec<u32> = m.idx0.iter().zip(&m.idx1).map(|(&a, &b)| pair_key(a as u64, b as u64)).collect();
     rec.insert(MATCHED_PAIRS.into(), Tensor::new(pairs, &dev).map_err(&err)?);
     rec.insert("corr.weight".into(), Tensor::new(m.weight.clone(), &dev).map_err(&err)?);
-    rec.insert("align.Rt".into(), Tensor::new(rt, &dev).map_err(&err)?);
-    rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(&est.rt, &p, &q, &w) as f32], &dev).map_err(&err)?);
+    rec.insert("align.Rt".into(), Tensor::new(&row_major(fit), &dev).map_err(&err)?);
+    rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(fit, &p, &q, &w) as f32], &dev).map_err(&err)?);
     Ok(())
 }
 
@@ -190,8 +210,8 @@ fn check_opened(dir: &Path, case: &str, io: &TensorFile) -> Result<Vec<Diff>> {
     }
     let mut eval = run_case(&weights, io, &io_path, BnMode::Eval)?;
     let mut batch_bn = run_case(&weights, io, &io_path, BnMode::Batch)?;
-    for rec in [&mut eval, &mut batch_bn] {
-        register(rec, io, &io_path)?;
+    for (rec, prefix) in [(&mut eval, ""), (&mut batch_bn, "trainbn.")] {
+        register(rec, io, &io_path, prefix)?;
     }
     let mut out = Vec::new();
     for f in std::iter::once(io).chain(&extras) {
