@@ -1,30 +1,75 @@
-//! Winograd F(2x2, 3x3) for the stride-1, pad-1 3x3 convolutions (38.8 GFLOP of a 128x128
-//! pair's two views, nearly all of the visual branch): each 2x2 output tile is A^T [(G g G^T) ⊙ (B^T d B)] A of
-//! its 4x4 input patch d (Lavin & Gray 2016), so the gemms do 16 products per tile where
-//! im2col does 36, 2.25x fewer. The backward pass is the exact adjoint of these linear maps,
-//! with its own gemms in the transformed domain:
+//! Winograd F(4x4, 3x3) for the stride-1, pad-1 3x3 convolutions (38.8 GFLOP of a 128x128
+//! pair's two views, nearly all of the visual branch): each 4x4 output tile is
+//! A^T [(G g G^T) ⊙ (B^T d B)] A of its 6x6 input patch d (Lavin & Gray 2016, interpolation
+//! points 0, ±1, ±2 and infinity), so the gemms do 36 products per tile where im2col does 144,
+//! 4x fewer (F(2x2, 3x3), used before, did 16 per 2x2 tile: 2.25x fewer). The price is
+//! rounding: in f32 about 1e-5 of the output's scale per layer against 1e-6 for F(2x2) and
+//! 2e-7 for a direct sum. The backward pass is the exact adjoint of these linear maps, with its
+//! own gemms in the transformed domain:
 //! dM = A dY A^T, dV = U^T dM, dX = scatter of B dV B^T, dU = dM V^T, dW = G^T dU G.
-//! Tensors in the transformed domain are [16][channels][tiles] (tiles row-major), worked in
+//! Tensors in the transformed domain are [36][channels][tiles] (tiles row-major), worked in
 //! chunks of tile rows so that a chunk stays in cache between its transforms and gemms.
 
 use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-/// A chunk's transformed input and output together hold at most this many elements (2^18,
-/// 2^19 and 2^22 were slower in `bench features`), unless that is fewer than `MIN_TILES`
-/// tiles (the gemms' column count; an image or its last chunk may have fewer still).
+/// A chunk's transformed input and output together hold at most this many elements, unless
+/// that is fewer than `MIN_TILES` tiles (the gemms' column count; an image or its last chunk
+/// may have fewer still).
 const CHUNK_ELEMS: usize = 1 << 20;
 const MIN_TILES: usize = 128;
 
-/// The 2x2 output tiles of one image and how they are chunked.
+/// Interpolation points 0, 1, -1, 2, -2 and infinity: B^T (6x6), G (6x3), A^T (4x6).
+const BT: [[f64; 6]; 6] = [
+    [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+    [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+    [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+    [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+    [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+    [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+];
+const G: [[f64; 3]; 6] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+const AT: [[f64; 6]; 4] = [
+    [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+    [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+    [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+    [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+];
+/// Their transposes, for the adjoints.
+const B: [[f64; 6]; 6] = transpose(BT);
+const A: [[f64; 4]; 6] = transpose(AT);
+const GT: [[f64; 6]; 3] = transpose(G);
+
+const fn transpose<const I: usize, const J: usize>(m: [[f64; J]; I]) -> [[f64; I]; J] {
+    let mut t = [[0.0; I]; J];
+    let mut i = 0;
+    while i < I {
+        let mut j = 0;
+        while j < J {
+            t[j][i] = m[i][j];
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+}
+
+/// The 4x4 output tiles of one image and how they are chunked.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Tiles {
     ci: usize,
     co: usize,
     h: usize,
     w: usize,
-    /// Tile rows and columns: ceil(h / 2), ceil(w / 2).
+    /// Tile rows and columns: ceil(h / 4), ceil(w / 4).
     th: usize,
     tw: usize,
     /// Tile rows per chunk.
@@ -33,8 +78,8 @@ pub(super) struct Tiles {
 
 impl Tiles {
     pub(super) fn new(g: &Geom) -> Tiles {
-        let (th, tw) = (g.h.div_ceil(2), g.w.div_ceil(2));
-        let per_row = 16 * (g.ci + g.co) * tw;
+        let (th, tw) = (g.h.div_ceil(4), g.w.div_ceil(4));
+        let per_row = 36 * (g.ci + g.co) * tw;
         let rows = (CHUNK_ELEMS / per_row).max(MIN_TILES.div_ceil(tw)).clamp(1, th);
         Tiles { ci: g.ci, co: g.co, h: g.h, w: g.w, th, tw, rows }
     }
@@ -43,7 +88,7 @@ impl Tiles {
         let (rows, th, tw) = (self.rows, self.th, self.tw);
         (0..th).step_by(rows).map(move |i0| {
             let i1 = (i0 + rows).min(th);
-            Chunk { i0, i1, tw, tiles: (i1 - i0) * tw }
+            Chunk { i0, i1, tiles: (i1 - i0) * tw }
         })
     }
 
@@ -51,9 +96,10 @@ impl Tiles {
         self.rows * self.tw
     }
 
-    /// Elements of one deinterleaved padded plane: 2 th + 2 rows of even and odd columns.
+    /// Elements of one padded gradient plane: 4 th + 2 rows, each as its 4 column phases of
+    /// `tw + 1` values (phase p holds padded columns 4k + p).
     fn pad_plane(&self) -> usize {
-        (2 * self.th + 2) * 2 * (self.tw + 1)
+        (4 * self.th + 2) * 4 * (self.tw + 1)
     }
 }
 
@@ -62,41 +108,33 @@ impl Tiles {
 struct Chunk {
     i0: usize,
     i1: usize,
-    tw: usize,
     tiles: usize,
 }
 
-impl Chunk {
-    /// Where channel k's tile row i starts in a transformed plane [channels][tiles].
-    fn at(&self, k: usize, i: usize) -> usize {
-        k * self.tiles + (i - self.i0) * self.tw
-    }
-}
+/// Kernels per block of the weight transforms, so that a block's planes stay in cache.
+const KBLOCK: usize = 512;
 
-/// G g: the weight transform.
-#[inline(always)]
-fn gt<T: Real>([g0, g1, g2]: [T; 3]) -> [T; 4] {
-    let half = T::from(0.5).unwrap();
-    [g0, (g0 + g1 + g2) * half, (g0 - g1 + g2) * half, g2]
-}
-
-/// G^T u: its adjoint.
-#[inline(always)]
-fn gt_adj<T: Real>([u0, u1, u2, u3]: [T; 4]) -> [T; 3] {
-    let half = T::from(0.5).unwrap();
-    [u0 + (u1 + u2) * half, (u1 - u2) * half, (u1 + u2) * half + u3]
-}
-
-/// U[ξ][co][ci] = (G g G^T)[ξ] of every 3x3 kernel g = w[co][ci].
+/// U[ξ][co][ci] = (G g G^T)[ξ] of every 3x3 kernel g = w[co][ci], on streams of kernels:
+/// the 9 taps of a block as planes, their rows through G, then the columns.
 fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
     let n = co * ci;
-    let mut u = vec![T::zero(); 16 * n];
-    for (k, g) in w.chunks_exact(9).enumerate() {
-        let rows: [[T; 4]; 3] = std::array::from_fn(|r| gt([g[3 * r], g[3 * r + 1], g[3 * r + 2]]));
-        for b in 0..4 {
-            for (a, v) in gt([rows[0][b], rows[1][b], rows[2][b]]).into_iter().enumerate() {
-                u[(4 * a + b) * n + k] = v;
+    let mut u = vec![T::zero(); 36 * n];
+    let (mut g, mut h) = (vec![T::zero(); 9 * KBLOCK], vec![T::zero(); 18 * KBLOCK]);
+    for k0 in (0..n).step_by(KBLOCK) {
+        let kb = KBLOCK.min(n - k0);
+        for (k, wk) in w[9 * k0..9 * (k0 + kb)].chunks_exact(9).enumerate() {
+            for (tap, &v) in wk.iter().enumerate() {
+                g[tap * KBLOCK + k] = v;
             }
+        }
+        // (g G^T)[r][b] in plane 6r + b, then (G g G^T)[a][b] in plane 6a + b of u.
+        for r in 0..3 {
+            let src = std::array::from_fn(|s| &g[(3 * r + s) * KBLOCK..][..kb]);
+            apply(&G, planes(&mut h, KBLOCK, 6 * r, 1, 0, kb), src);
+        }
+        for b in 0..6 {
+            let src = std::array::from_fn(|r| &h[(6 * r + b) * KBLOCK..][..kb]);
+            apply(&G, planes(&mut u, n, b, 6, k0, kb), src);
         }
     }
     u
@@ -106,97 +144,107 @@ fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
 fn weights_adj<T: Real>(du: &[T], co: usize, ci: usize) -> Vec<T> {
     let n = co * ci;
     let mut dw = vec![T::zero(); 9 * n];
-    for (k, g) in dw.chunks_exact_mut(9).enumerate() {
-        let cols: [[T; 3]; 4] = std::array::from_fn(|b| gt_adj(std::array::from_fn(|a| du[(4 * a + b) * n + k])));
+    let (mut cols, mut g) = (vec![T::zero(); 18 * KBLOCK], vec![T::zero(); 9 * KBLOCK]);
+    for k0 in (0..n).step_by(KBLOCK) {
+        let kb = KBLOCK.min(n - k0);
+        // (G^T dU)[r][b] in plane 6r + b, then (G^T dU G)[r][s] in plane 3r + s.
+        for b in 0..6 {
+            let src = std::array::from_fn(|a| &du[(6 * a + b) * n + k0..][..kb]);
+            apply(&GT, planes(&mut cols, KBLOCK, b, 6, 0, kb), src);
+        }
         for r in 0..3 {
-            g[3 * r..3 * r + 3].copy_from_slice(&gt_adj([cols[0][r], cols[1][r], cols[2][r], cols[3][r]]));
+            let src = std::array::from_fn(|b| &cols[(6 * r + b) * KBLOCK..][..kb]);
+            apply(&GT, planes(&mut g, KBLOCK, 3 * r, 1, 0, kb), src);
+        }
+        for (k, wk) in dw[9 * k0..9 * (k0 + kb)].chunks_exact_mut(9).enumerate() {
+            for (tap, v) in wk.iter_mut().enumerate() {
+                *v = g[tap * KBLOCK + k];
+            }
         }
     }
     dw
 }
 
-// The data transforms, on streams of `tw` values (one per tile of a tile row): one store
-// stream per loop, so that every loop vectorises.
+// The transforms work on streams: of the tiles of a chunk (a tile row's `tw` tiles for the
+// splitting into column phases), or of kernels. One store stream per loop, so that every
+// loop vectorises.
 
+/// o = Σ_j c[j] x[j], leaving out the zero coefficients, in one zipped loop over six
+/// streams (the missing ones repeat the last with coefficient 0), which vectorises without
+/// bounds checks. Inlined with constant c, the products by ±1 fold away too.
 #[inline(always)]
-fn map2<T: Copy>(dst: &mut [T], x: &[T], y: &[T], f: impl Fn(T, T) -> T) {
-    dst.iter_mut().zip(x).zip(y).for_each(|((d, &x), &y)| *d = f(x, y));
+fn comb<T: Real, const J: usize>(o: &mut [T], x: [&[T]; J], c: [f64; J]) {
+    let [x0, x1, x2, x3, x4, x5]: [&[T]; 6] = std::array::from_fn(|j| x[j.min(J - 1)]);
+    let c: [T; 6] = std::array::from_fn(|j| if j < J { T::from_f64(c[j]) } else { T::zero() });
+    #[inline(always)]
+    fn term<T: Real>(acc: T, c: T, x: T) -> T {
+        if c == T::zero() {
+            acc
+        } else {
+            acc + c * x
+        }
+    }
+    // A for loop, not for_each: a closure handed to the iterator's fold is compiled apart,
+    // without AVX2 and without the constant coefficients, once the transforms grow large.
+    for ((((((o, &a), &b), &d), &e), &f), &g) in o.iter_mut().zip(x0).zip(x1).zip(x2).zip(x3).zip(x4).zip(x5) {
+        let acc = term(term(term(-T::zero(), c[0], a), c[1], b), c[2], d);
+        *o = term(term(term(acc, c[3], e), c[4], f), c[5], g);
+    }
 }
 
+/// o[i] = Σ_j m[i][j] x[j] for a constant matrix m of up to 6 rows, a row per statement so
+/// that each row's coefficients are constants where [`comb`] is inlined.
 #[inline(always)]
-fn map3<T: Copy>(dst: &mut [T], x: &[T], y: &[T], z: &[T], f: impl Fn(T, T, T) -> T) {
-    dst.iter_mut().zip(x).zip(y).zip(z).for_each(|(((d, &x), &y), &z)| *d = f(x, y, z));
+fn apply<T: Real, const I: usize, const J: usize>(m: &[[f64; J]; I], o: [&mut [T]; I], x: [&[T]; J]) {
+    let mut o = o.into_iter();
+    macro_rules! rows {
+        ($($i:literal)*) => {$(
+            if let Some(&row) = m.get($i) {
+                comb(o.next().expect("one output per row"), x, row);
+            }
+        )*};
+    }
+    rows!(0 1 2 3 4 5);
 }
 
 #[inline(always)]
 fn add_into<T: Real>(dst: &mut [T], x: &[T]) {
-    dst.iter_mut().zip(x).for_each(|(d, &x)| *d += x);
-}
-
-/// B^T d, the input transform: (d0 - d2, d1 + d2, d2 - d1, d1 - d3).
-#[inline(always)]
-fn bt<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], [d0, d1, d2, d3]: [&[T]; 4]) {
-    map2(o0, d0, d2, |a, b| a - b);
-    map2(o1, d1, d2, |a, b| a + b);
-    map2(o2, d2, d1, |a, b| a - b);
-    map2(o3, d1, d3, |a, b| a - b);
-}
-
-/// B v, its adjoint: (v0, v1 - v2 + v3, v1 + v2 - v0, -v3).
-#[inline(always)]
-fn bt_adj<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], [v0, v1, v2, v3]: [&[T]; 4]) {
-    o0.copy_from_slice(v0);
-    map3(o1, v1, v2, v3, |a, b, c| a - b + c);
-    map3(o2, v1, v2, v0, |a, b, c| a + b - c);
-    o3.iter_mut().zip(v3).for_each(|(d, &x)| *d = -x);
-}
-
-/// A^T m, the output transform: (m0 + m1 + m2, m1 - m2 - m3).
-#[inline(always)]
-fn at<T: Real>([o0, o1]: [&mut [T]; 2], [m0, m1, m2, m3]: [&[T]; 4]) {
-    map3(o0, m0, m1, m2, |a, b, c| a + b + c);
-    map3(o1, m1, m2, m3, |a, b, c| a - b - c);
-}
-
-/// A y, its adjoint: (y0, y0 + y1, y0 - y1, -y1).
-#[inline(always)]
-fn at_adj<T: Real>([o0, o1, o2, o3]: [&mut [T]; 4], [y0, y1]: [&[T]; 2]) {
-    o0.copy_from_slice(y0);
-    map2(o1, y0, y1, |a, b| a + b);
-    map2(o2, y0, y1, |a, b| a - b);
-    o3.iter_mut().zip(y1).for_each(|(d, &x)| *d = -x);
-}
-
-/// a[k], b[k] = x[2k], x[2k + 1], zero past the end of x (all zero for a row outside the
-/// image, None). Whole pairs first, apart from an odd last value, so that the loop vectorises.
-#[inline(always)]
-fn split_pairs<T: Real>(x: Option<&[T]>, a: &mut [T], b: &mut [T]) {
-    let (pairs, odd) = x.map_or((&[][..], &[][..]), |x| x.split_at(x.len() & !1));
-    let mut n = pairs.len() / 2;
-    for ((p, a), b) in pairs.chunks_exact(2).zip(&mut a[..n]).zip(&mut b[..n]) {
-        *a = p[0];
-        *b = p[1];
+    for (d, &x) in dst.iter_mut().zip(x) {
+        *d += x;
     }
-    if let Some(&v) = odd.first() {
-        (a[n], b[n]) = (v, T::zero());
-        n += 1;
-    }
-    a[n..].fill(T::zero());
-    b[n..].fill(T::zero());
 }
 
-/// The inverse: dst[2k], dst[2k + 1] = a[k], b[k], as far as dst goes.
+/// ph[q][k] = x[4k + q], zero past the end of x (all zero for a row outside the image, None),
+/// each phase as far as its slice goes.
 #[inline(always)]
-fn join_pairs<T: Real>(dst: &mut [T], a: &[T], b: &[T]) {
-    let len = dst.len();
-    let (pairs, odd) = dst.split_at_mut(len & !1);
-    let n = pairs.len() / 2;
-    for ((p, &a), &b) in pairs.chunks_exact_mut(2).zip(&a[..n]).zip(&b[..n]) {
-        p[0] = a;
-        p[1] = b;
+fn split4<T: Real>(x: Option<&[T]>, ph: [&mut [T]; 4]) {
+    let x = x.unwrap_or(&[]);
+    let n = x.len() / 4;
+    let rest = &x[4 * n..];
+    for (q, p) in ph.into_iter().enumerate() {
+        // One store stream per loop: a strided load, vectorised with shuffles.
+        for (p, quad) in p.iter_mut().zip(x.chunks_exact(4)) {
+            *p = quad[q];
+        }
+        let tail = &mut p[n..];
+        tail.fill(T::zero());
+        if let (Some(&v), Some(t)) = (rest.get(q), tail.first_mut()) {
+            *t = v;
+        }
     }
-    if let Some(v) = odd.first_mut() {
-        *v = a[n];
+}
+
+/// The inverse: dst[4k + q] = ph[q][k], as far as dst goes.
+#[inline(always)]
+fn join4<T: Real>(dst: &mut [T], ph: [&[T]; 4]) {
+    let n = dst.len() / 4;
+    let (quads, rest) = dst.split_at_mut(4 * n);
+    let [a, b, c, d] = ph.map(|p| &p[..n]);
+    for ((((q, &a), &b), &c), &d) in quads.chunks_exact_mut(4).zip(a).zip(b).zip(c).zip(d) {
+        (q[0], q[1], q[2], q[3]) = (a, b, c, d);
+    }
+    for (v, p) in rest.iter_mut().zip(ph) {
+        *v = p[n];
     }
 }
 
@@ -207,38 +255,54 @@ fn rows<T, const N: usize>(buf: &mut [T], len: usize) -> [&mut [T]; N] {
     std::array::from_fn(|_| it.next().expect("row buffer too short"))
 }
 
-/// The `tw` values at `off` of planes first, first + step, .. (4 of them) of `buf`, whose
+/// The `len` values at `off` of planes first, first + step, .. (`N` of them) of `buf`, whose
 /// planes are `plane` long.
 #[inline(always)]
-fn planes<T>(buf: &mut [T], plane: usize, first: usize, step: usize, off: usize, tw: usize) -> [&mut [T]; 4] {
+fn planes<T, const N: usize>(
+    buf: &mut [T],
+    plane: usize,
+    first: usize,
+    step: usize,
+    off: usize,
+    len: usize,
+) -> [&mut [T]; N] {
     let mut it = buf.chunks_exact_mut(plane).skip(first).step_by(step);
-    std::array::from_fn(|_| &mut it.next().expect("plane out of range")[off..off + tw])
+    std::array::from_fn(|_| &mut it.next().expect("plane out of range")[off..off + len])
 }
 
 crate::cpu::avx2_dispatch! {
-    /// V[ξ][c][t] = (B^T d B)[ξ] of the 4x4 padded input patch d of every tile t of tile rows
+    /// V[ξ][c][t] = (B^T d B)[ξ] of the 6x6 padded input patch d of every tile t of tile rows
     /// ch.i0..ch.i1 (t counted from the chunk's first tile) and channel c.
     fn input_transform<T: Real>(t: &Tiles, x: &[T], ch: Chunk, v: &mut [T], buf: &mut [T]) {
         let (tw, tc) = (t.tw, ch.tiles);
-        let (eo, rt) = buf.split_at_mut(2 * (tw + 1));
-        let rt = &mut rt[..16 * tw];
+        let (ph, rt) = buf.split_at_mut(4 * (tw + 1));
+        let rt = &mut rt[..36 * tc];
         for (c, xc) in x.chunks_exact(t.h * t.w).enumerate() {
-            for i in ch.i0..ch.i1 {
-                // Slot pr % 4 of `rt` holds R[pr][b], the row transform of padded row pr
-                // (input row pr - 1); a tile row shares two rows with the one before.
-                let first = if i == ch.i0 { 2 * i } else { 2 * i + 2 };
-                for pr in first..2 * i + 4 {
-                    let (e, o) = eo.split_at_mut(tw + 1);
-                    e[0] = T::zero();
-                    let row = pr.checked_sub(1).filter(|&y| y < t.h).map(|y| &xc[y * t.w..(y + 1) * t.w]);
-                    split_pairs(row, o, &mut e[1..]);
-                    bt(rows(&mut rt[4 * (pr % 4) * tw..], tw), [&e[..tw], &o[..tw], &e[1..], &o[1..]]);
+            // R[r][b] in plane 6r + b of `rt`: row r of every tile's patch, transformed.
+            for pr in 4 * ch.i0..4 * ch.i1 + 2 {
+                let row = pr.checked_sub(1).filter(|&y| y < t.h).map(|y| &xc[y * t.w..(y + 1) * t.w]);
+                // Phase p, index k: padded column 4k + p, which is input column 4k + p - 1.
+                let [p0, p1, p2, p3] = rows(ph, tw + 1);
+                p0[0] = T::zero();
+                split4(row, [&mut *p1, &mut *p2, &mut *p3, &mut p0[1..]]);
+                let d = [&p0[..tw], &p1[..tw], &p2[..tw], &p3[..tw], &p0[1..], &p1[1..]];
+                // Padded row 4i + r is row r of tile row i, and row r + 4 of tile row i - 1
+                // when r < 2: transformed once, copied to the second place.
+                let (i, r) = (pr / 4, pr % 4);
+                let [first, second] = [(i < ch.i1).then_some((i, r)), (r < 2 && i > ch.i0).then(|| (i - 1, r + 4))];
+                let mut spots = first.into_iter().chain(second).map(|(i, r)| (6 * r * tc, (i - ch.i0) * tw));
+                let (base, off) = spots.next().expect("every padded row of a chunk is in one of its tiles");
+                apply(&BT, planes(&mut rt[base..], tc, 0, 1, off, tw), d);
+                if let Some((base2, off2)) = spots.next() {
+                    for b in 0..6 {
+                        let from = base + b * tc + off;
+                        rt.copy_within(from..from + tw, base2 + b * tc + off2);
+                    }
                 }
-                let off = ch.at(c, i);
-                for b in 0..4 {
-                    let src = std::array::from_fn(|r| &rt[(4 * ((2 * i + r) % 4) + b) * tw..][..tw]);
-                    bt(planes(v, t.ci * tc, b, 4, off, tw), src);
-                }
+            }
+            for b in 0..6 {
+                let src = std::array::from_fn(|r| &rt[(6 * r + b) * tc..][..tc]);
+                apply(&BT, planes(v, t.ci * tc, b, 6, c * tc, tc), src);
             }
         }
     }
@@ -248,24 +312,24 @@ crate::cpu::avx2_dispatch! {
     /// y[k] for the tile rows of `ch` from M[ξ][k][t]: each tile's A^T M A, cut at the image edge.
     fn output_transform<T: Real>(t: &Tiles, m: &[T], ch: Chunk, y: &mut [T], buf: &mut [T]) {
         let (tw, tc) = (t.tw, ch.tiles);
-        let (pb, yb) = buf.split_at_mut(8 * tw);
+        let (pb, yb) = buf.split_at_mut(24 * tc);
+        let yb = &mut yb[..16 * tc];
         for (k, yk) in y.chunks_exact_mut(t.h * t.w).enumerate() {
+            // P[a][q] in plane 4a + q (row a of each tile's M, transformed), then Y[p][q] in
+            // plane 4q + p.
+            for a in 0..6 {
+                let src = std::array::from_fn(|b| &m[((6 * a + b) * t.co + k) * tc..][..tc]);
+                apply(&AT, planes(pb, tc, 4 * a, 1, 0, tc), src);
+            }
+            for q in 0..4 {
+                let src = std::array::from_fn(|a| &pb[(4 * a + q) * tc..][..tc]);
+                apply(&AT, planes(yb, tc, 4 * q, 1, 0, tc), src);
+            }
             for i in ch.i0..ch.i1 {
-                let off = ch.at(k, i);
-                // P[a][q] (row a of M, transformed), then Y[p][q], stored q-major.
-                for a in 0..4 {
-                    let src = std::array::from_fn(|b| &m[(4 * a + b) * t.co * tc + off..][..tw]);
-                    at(rows(&mut pb[2 * a * tw..], tw), src);
-                }
-                for q in 0..2 {
-                    let src = std::array::from_fn(|a| &pb[(2 * a + q) * tw..][..tw]);
-                    at(rows(&mut yb[2 * q * tw..], tw), src);
-                }
-                for p in 0..2 {
-                    let oy = 2 * i + p;
-                    if oy < t.h {
-                        join_pairs(&mut yk[oy * t.w..(oy + 1) * t.w], &yb[p * tw..][..tw], &yb[(2 + p) * tw..][..tw]);
-                    }
+                for p in (0..4).filter(|p| 4 * i + p < t.h) {
+                    let oy = 4 * i + p;
+                    let src = std::array::from_fn(|q| &yb[(4 * q + p) * tc + (i - ch.i0) * tw..][..tw]);
+                    join4(&mut yk[oy * t.w..(oy + 1) * t.w], src);
                 }
             }
         }
@@ -277,51 +341,52 @@ crate::cpu::avx2_dispatch! {
     /// [`output_transform`].
     fn output_adjoint<T: Real>(t: &Tiles, dy: &[T], ch: Chunk, dm: &mut [T], buf: &mut [T]) {
         let (tw, tc) = (t.tw, ch.tiles);
-        let (yb, qb) = buf.split_at_mut(4 * tw);
-        let qb = &mut qb[..8 * tw];
+        let (yb, qb) = buf.split_at_mut(16 * tc);
+        let qb = &mut qb[..24 * tc];
         for (k, dyk) in dy.chunks_exact(t.h * t.w).enumerate() {
+            // dY[p][q] in plane 4p + q: the column phases of each tile's output row p.
             for i in ch.i0..ch.i1 {
-                // Q[p][b]: output row 2i + p's even and odd columns, transformed.
-                for p in 0..2 {
-                    let (ye, yo) = yb[2 * p * tw..(2 * p + 2) * tw].split_at_mut(tw);
-                    let oy = 2 * i + p;
-                    split_pairs((oy < t.h).then(|| &dyk[oy * t.w..(oy + 1) * t.w]), ye, yo);
-                    at_adj(rows(&mut qb[4 * p * tw..], tw), [&*ye, &*yo]);
+                for p in 0..4 {
+                    let oy = 4 * i + p;
+                    let row = (oy < t.h).then(|| &dyk[oy * t.w..(oy + 1) * t.w]);
+                    split4(row, planes(yb, tc, 4 * p, 1, (i - ch.i0) * tw, tw));
                 }
-                let off = ch.at(k, i);
-                for b in 0..4 {
-                    let src = [&qb[b * tw..][..tw], &qb[(4 + b) * tw..][..tw]];
-                    at_adj(planes(dm, t.co * tc, b, 4, off, tw), src);
-                }
+            }
+            // Q[p][b] in plane 6p + b, then dM.
+            for p in 0..4 {
+                let src = std::array::from_fn(|q| &yb[(4 * p + q) * tc..][..tc]);
+                apply(&A, planes(qb, tc, 6 * p, 1, 0, tc), src);
+            }
+            for b in 0..6 {
+                let src = std::array::from_fn(|p| &qb[(6 * p + b) * tc..][..tc]);
+                apply(&A, planes(dm, t.co * tc, b, 6, k * tc, tc), src);
             }
         }
     }
 }
 
 crate::cpu::avx2_dispatch! {
-    /// Adds each tile's B dV B^T to its patch of the padded gradient planes (deinterleaved:
-    /// every padded row as its even then its odd columns, `tw + 1` each): the adjoint of
-    /// [`input_transform`].
+    /// Adds each tile's B dV B^T to its patch of the padded gradient planes (each padded row
+    /// as its 4 column phases, `tw + 1` values each): the adjoint of [`input_transform`].
     fn input_adjoint<T: Real>(t: &Tiles, dv: &[T], ch: Chunk, pad: &mut [T], buf: &mut [T]) {
         let (tw, tc) = (t.tw, ch.tiles);
-        let (wb, db) = buf.split_at_mut(16 * tw);
-        let db = &mut db[..4 * tw];
+        let (wb, db) = buf.split_at_mut(36 * tc);
+        let db = &mut db[..6 * tc];
         for (c, pc) in pad.chunks_exact_mut(t.pad_plane()).enumerate() {
-            for i in ch.i0..ch.i1 {
-                let off = ch.at(c, i);
-                // W[r][b] = column b of the tile's B dV, then each row r's (B dV B^T)[r].
-                for b in 0..4 {
-                    let src = std::array::from_fn(|a| &dv[(4 * a + b) * t.ci * tc + off..][..tw]);
-                    bt_adj(planes(wb, tw, b, 4, 0, tw), src);
-                }
-                for r in 0..4 {
-                    let src = std::array::from_fn(|s| &wb[(4 * r + s) * tw..][..tw]);
-                    bt_adj(rows(db, tw), src);
-                    let (e, o) = pc[(2 * i + r) * 2 * (tw + 1)..][..2 * (tw + 1)].split_at_mut(tw + 1);
-                    add_into(&mut e[..tw], &db[..tw]);
-                    add_into(&mut o[..tw], &db[tw..2 * tw]);
-                    add_into(&mut e[1..], &db[2 * tw..3 * tw]);
-                    add_into(&mut o[1..], &db[3 * tw..]);
+            // W[r][b] in plane 6r + b: column b of each tile's B dV; then row r's B dV B^T.
+            for b in 0..6 {
+                let src = std::array::from_fn(|a| &dv[((6 * a + b) * t.ci + c) * tc..][..tc]);
+                apply(&B, planes(wb, tc, b, 6, 0, tc), src);
+            }
+            for r in 0..6 {
+                let src = std::array::from_fn(|s| &wb[(6 * r + s) * tc..][..tc]);
+                apply(&B, rows(db, tc), src);
+                for i in ch.i0..ch.i1 {
+                    // Patch column s is phase s % 4 at offset s / 4.
+                    let prow = &mut pc[(4 * i + r) * 4 * (tw + 1)..][..4 * (tw + 1)];
+                    for (s, ds) in db.chunks_exact(tc).enumerate() {
+                        add_into(&mut prow[(s % 4) * (tw + 1) + s / 4..][..tw], &ds[(i - ch.i0) * tw..][..tw]);
+                    }
                 }
             }
         }
@@ -341,10 +406,11 @@ impl<T: Real> Bufs<T> {
     fn new(t: &Tiles, pad: bool) -> Self {
         let tc = t.chunk_tiles();
         Bufs {
-            v: vec![T::zero(); 16 * t.ci * tc],
-            m: vec![T::zero(); 16 * t.co * tc],
-            // The most a transform takes: input_adjoint's 20 streams of tw.
-            rows: vec![T::zero(); 20 * (t.tw + 1)],
+            v: vec![T::zero(); 36 * t.ci * tc],
+            m: vec![T::zero(); 36 * t.co * tc],
+            // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles (or
+            // input_transform's 36 and 4 column phases of a row).
+            rows: vec![T::zero(); 42 * tc + 4 * (t.tw + 1)],
             pad: vec![T::zero(); if pad { t.ci * t.pad_plane() } else { 0 }],
         }
     }
@@ -353,7 +419,7 @@ impl<T: Real> Bufs<T> {
 fn fwd_image<T: Real>(t: &Tiles, u: &[T], x: &[T], y: &mut [T], s: &mut Bufs<T>, par: Parallelism) {
     for ch in t.chunks() {
         let tc = ch.tiles;
-        let (v, m) = (&mut s.v[..16 * t.ci * tc], &mut s.m[..16 * t.co * tc]);
+        let (v, m) = (&mut s.v[..36 * t.ci * tc], &mut s.m[..36 * t.co * tc]);
         input_transform(t, x, ch, v, &mut s.rows);
         for ((mx, vx), ux) in
             m.chunks_exact_mut(t.co * tc).zip(v.chunks_exact(t.ci * tc)).zip(u.chunks_exact(t.co * t.ci))
@@ -371,7 +437,7 @@ fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs
     s.pad.fill(T::zero());
     for ch in t.chunks() {
         let tc = ch.tiles;
-        let (v, dm) = (&mut s.v[..16 * t.ci * tc], &mut s.m[..16 * t.co * tc]);
+        let (v, dm) = (&mut s.v[..36 * t.ci * tc], &mut s.m[..36 * t.co * tc]);
         output_adjoint(t, dy, ch, dm, &mut s.rows);
         if need.dw {
             input_transform(t, x, ch, v, &mut s.rows);
@@ -398,8 +464,8 @@ fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs
         let tw = t.tw;
         for (dxc, pc) in dx.chunks_exact_mut(t.h * t.w).zip(s.pad.chunks_exact(t.pad_plane())) {
             for (y, row) in dxc.chunks_exact_mut(t.w).enumerate() {
-                let (e, o) = pc[(y + 1) * 2 * (tw + 1)..][..2 * (tw + 1)].split_at(tw + 1);
-                join_pairs(row, o, &e[1..]);
+                let ph = |p: usize| &pc[((y + 1) * 4 + p) * (tw + 1)..][..tw + 1];
+                join4(row, [ph(1), ph(2), ph(3), &ph(0)[1..]]);
             }
         }
     }
@@ -422,7 +488,7 @@ pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], w: &[T]) -> Vec<T> {
 pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: BwdIo<T>) {
     let BwdIo { x, dy, dx, dw } = io;
     let u = weights(w, t.co, t.ci);
-    let (par, nu) = (g.par(), if need.dw { 16 * t.co * t.ci } else { 0 });
+    let (par, nu) = (g.par(), if need.dw { 36 * t.co * t.ci } else { 0 });
     let mut du: Vec<Vec<T>> = (0..g.b).map(|_| vec![T::zero(); nu]).collect();
     dx.par_chunks_mut(g.x_len())
         .zip(du.par_iter_mut())
@@ -449,7 +515,9 @@ mod tests {
     /// 1x1 image: y, dX and dW against candle's conv2d and its backward, in f64.
     #[test]
     fn every_chunking_gives_the_convolution_and_its_gradients() {
-        for (i, &(b, ci, co, h, w)) in [(2, 3, 5, 7, 9), (1, 4, 2, 10, 5), (2, 2, 3, 1, 1)].iter().enumerate() {
+        for (i, &(b, ci, co, h, w)) in
+            [(2, 3, 5, 7, 9), (1, 4, 2, 10, 5), (1, 2, 3, 8, 12), (2, 2, 3, 1, 1)].iter().enumerate()
+        {
             let i = i as u64;
             let x = uniform(&[b, ci, h, w], -1.0, 1.0, 70 + i);
             let wt = uniform(&[co, ci, 3, 3], -1.0, 1.0, 80 + i);
@@ -490,7 +558,7 @@ mod tests {
     #[test]
     fn weight_transform_and_its_adjoint_are_transposes() {
         let g: Vec<f64> = uniform(&[2, 3, 3, 3], -1.0, 1.0, 100).flatten_all().unwrap().to_vec1().unwrap();
-        let u: Vec<f64> = uniform(&[16, 2, 3], -1.0, 1.0, 101).flatten_all().unwrap().to_vec1().unwrap();
+        let u: Vec<f64> = uniform(&[36, 2, 3], -1.0, 1.0, 101).flatten_all().unwrap().to_vec1().unwrap();
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(a, b)| a * b).sum::<f64>();
         let (lhs, rhs) = (dot(&weights(&g, 2, 3), &u), dot(&g, &weights_adj(&u, 2, 3)));
         assert!((lhs - rhs).abs() < 1e-12 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
