@@ -88,9 +88,8 @@ pub fn run_case(weights: &Path, io: &TensorFile, io_path: &Path, bn: BnMode) -> 
 /// the matched pairs, `corr.weight` and `align.Rt` / `align.corr_loss`, added to the record.
 /// `prefix` names this BatchNorm mode's recorded tensors.
 ///
-/// The recorded Rt is the fit of one subset (`align.best_seed`; the batch-statistics pass
-/// records no seed, so there it is the subset whose fit of ours is nearest): `align.Rt` is our
-/// fit of that subset. Which subset wins is not compared: with random weights some subsets
+/// The recorded Rt is the fit of one subset ([`recorded_seed`]): `align.Rt` is our fit of
+/// that subset. Which subset wins is not compared: with random weights some subsets
 /// are ill-conditioned (in mini48's batch-statistics pass a 4e-5 change of the weights turns
 /// one fit by about 10 degrees, and it becomes the best), so the winner is a matter of
 /// rounding. The selection itself (the first strict minimum) has its own unit test.
@@ -107,30 +106,65 @@ fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path,
     let m = correspondences(&view(0)?, &view(1)?, super::net::FEAT_DIM, &depth_mask(&p0), &depth_mask(&p1), 200);
     let (p, q) = (matched_points(&p0, &m.idx0), matched_points(&p1, &m.idx1));
     let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
+    // Both BatchNorm passes replay the same subsets (the reference seeds its RNG before each).
     let sub = io.i64("align.subsets")?;
     let width = sub.shape.last().copied().unwrap_or(1);
     let subsets: Vec<Vec<usize>> = sub.data.chunks(width).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
     let hyps = hypotheses(&p, &q, &w, &subsets, weighted_procrustes);
-    let row_major = |h: &crate::geom::Pose| crate::geom::pose_3x4_row_major(h).map(|x| x as f32);
-    let seed = match io.contains(&format!("{prefix}align.best_seed")) {
-        true => io.i64(&format!("{prefix}align.best_seed"))?.data[0] as usize,
-        false => {
-            let want = io.f64(&format!("{prefix}align.Rt"))?.data;
-            let off = |h: &crate::geom::Pose| {
-                row_major(h).iter().zip(&want).fold(0f64, |m, (&a, &b)| m.max((a as f64 - b).abs()))
-            };
-            (0..hyps.len()).min_by(|&a, &b| off(&hyps[a]).total_cmp(&off(&hyps[b]))).unwrap_or(0)
-        }
-    };
-    let fit =
-        hyps.get(seed).ok_or_else(|| Error::format(io_path, format!("{prefix}align.best_seed {seed} out of range")))?;
     let dev = candle_core::Device::Cpu;
     let pairs: Vec<u32> = m.idx0.iter().zip(&m.idx1).map(|(&a, &b)| pair_key(a as u64, b as u64)).collect();
     rec.insert(MATCHED_PAIRS.into(), Tensor::new(pairs, &dev).map_err(&err)?);
     rec.insert("corr.weight".into(), Tensor::new(m.weight.clone(), &dev).map_err(&err)?);
-    rec.insert("align.Rt".into(), Tensor::new(&row_major(fit), &dev).map_err(&err)?);
-    rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(fit, &p, &q, &w) as f32], &dev).map_err(&err)?);
+    if let Some(seed) = recorded_seed(io, prefix, (&p0, &p1), &subsets)? {
+        let fit =
+            hyps.get(seed).ok_or_else(|| Error::format(io_path, format!("{prefix}align seed {seed} out of range")))?;
+        let rt = crate::geom::pose_3x4_row_major(fit).map(|x| x as f32);
+        rec.insert("align.Rt".into(), Tensor::new(&rt, &dev).map_err(&err)?);
+        rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(fit, &p, &q, &w) as f32], &dev).map_err(&err)?);
+    }
     Ok(())
+}
+
+/// The subset whose fit the recorded `align.Rt` is: `align.best_seed`, or where no seed is
+/// recorded (the batch-statistics pass), the subset whose fit on the recorded correspondences
+/// is nearest the recorded Rt. None when the case records no alignment.
+fn recorded_seed(
+    io: &TensorFile,
+    prefix: &str,
+    (p0, p1): (&[[f32; 3]], &[[f32; 3]]),
+    subsets: &[Vec<usize>],
+) -> Result<Option<usize>> {
+    use crate::register::{matched_points, procrustes::weighted_procrustes, ransac::hypotheses};
+    let name = |n: &str| format!("{prefix}{n}");
+    if io.contains(&name("align.best_seed")) {
+        let seed = io.i64(&name("align.best_seed"))?.data.first().copied();
+        return seed.map(|s| Some(s as usize)).ok_or_else(|| Error::format(io.path(), "empty align.best_seed"));
+    }
+    let needed = ["align.Rt", "corr.idx_0", "corr.idx_1", "corr.weight"];
+    if !needed.iter().all(|n| io.contains(&name(n))) {
+        return Ok(None);
+    }
+    let idx = |n: &str, pixels: usize| -> Result<Vec<u32>> {
+        let ids = io.i64(&name(n))?.data;
+        match ids.iter().all(|&i| (0..pixels as i64).contains(&i)) {
+            true => Ok(ids.iter().map(|&i| i as u32).collect()),
+            false => Err(Error::format(io.path(), format!("{} holds a pixel outside its view", name(n)))),
+        }
+    };
+    let (i0, i1) = (idx("corr.idx_0", p0.len())?, idx("corr.idx_1", p1.len())?);
+    let (p, q) = (matched_points(p0, &i0), matched_points(p1, &i1));
+    let w = io.f64(&name("corr.weight"))?.data;
+    let want = io.f64(&name("align.Rt"))?.data;
+    let off = |h: &crate::geom::Pose| {
+        let d = crate::geom::pose_3x4_row_major(h).iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            d
+        }
+    };
+    let fits = hypotheses(&p, &q, &w, subsets, weighted_procrustes);
+    Ok((0..fits.len()).min_by(|&a, &b| off(&fits[a]).total_cmp(&off(&fits[b]))))
 }
 
 /// Not a recorded tensor: the (idx_0, idx_1) pairs, compared as a set (the top-k order of

@@ -16,7 +16,8 @@ use rayon::prelude::*;
 
 /// A chunk's transformed input and output together hold at most this many elements, unless
 /// that is fewer than `MIN_TILES` tiles (the gemms' column count; an image or its last chunk
-/// may have fewer still).
+/// may have fewer still). Tuned for F(2x2, 3x3) (2^18, 2^19 and 2^22 were slower); for
+/// F(4x4), 2^19 and 2^21 elements or 64 and 256 tiles differed from these within noise.
 const CHUNK_ELEMS: usize = 1 << 20;
 const MIN_TILES: usize = 128;
 
@@ -174,6 +175,7 @@ fn weights_adj<T: Real>(du: &[T], co: usize, ci: usize) -> Vec<T> {
 /// bounds checks. Inlined with constant c, the products by ±1 fold away too.
 #[inline(always)]
 fn comb<T: Real, const J: usize>(o: &mut [T], x: [&[T]; J], c: [f64; J]) {
+    debug_assert!(x.iter().all(|x| x.len() == o.len()), "streams of unequal length");
     let [x0, x1, x2, x3, x4, x5]: [&[T]; 6] = std::array::from_fn(|j| x[j.min(J - 1)]);
     let c: [T; 6] = std::array::from_fn(|j| if j < J { T::from_f64(c[j]) } else { T::zero() });
     #[inline(always)]
@@ -394,7 +396,7 @@ crate::cpu::avx2_dispatch! {
 }
 
 /// Per-worker buffers: a chunk's transformed input (or its gradient) and output (or its
-/// gradient), the row streams, and in backward the padded gradient planes.
+/// gradient), the transforms' scratch planes, and in backward the padded gradient planes.
 struct Bufs<T> {
     v: Vec<T>,
     m: Vec<T>,
@@ -408,9 +410,9 @@ impl<T: Real> Bufs<T> {
         Bufs {
             v: vec![T::zero(); 36 * t.ci * tc],
             m: vec![T::zero(); 36 * t.co * tc],
-            // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles (or
-            // input_transform's 36 and 4 column phases of a row).
-            rows: vec![T::zero(); 42 * tc + 4 * (t.tw + 1)],
+            // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles, or
+            // input_transform's 36 and a row's 4 column phases.
+            rows: vec![T::zero(); (42 * tc).max(36 * tc + 4 * (t.tw + 1))],
             pad: vec![T::zero(); if pad { t.ci * t.pad_plane() } else { 0 }],
         }
     }
@@ -516,7 +518,9 @@ mod tests {
     #[test]
     fn every_chunking_gives_the_convolution_and_its_gradients() {
         for (i, &(b, ci, co, h, w)) in
-            [(2, 3, 5, 7, 9), (1, 4, 2, 10, 5), (1, 2, 3, 8, 12), (2, 2, 3, 1, 1)].iter().enumerate()
+            [(2, 3, 5, 7, 9), (1, 4, 2, 10, 5), (1, 2, 3, 8, 12), (1, 2, 3, 3, 6), (1, 2, 2, 2, 7), (2, 2, 3, 1, 1)]
+                .iter()
+                .enumerate()
         {
             let i = i as u64;
             let x = uniform(&[b, ci, h, w], -1.0, 1.0, 70 + i);
@@ -562,5 +566,22 @@ mod tests {
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(a, b)| a * b).sum::<f64>();
         let (lhs, rhs) = (dot(&weights(&g, 2, 3), &u), dot(&g, &weights_adj(&u, 2, 3)));
         assert!((lhs - rhs).abs() < 1e-12 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
+    }
+
+    /// Over several blocks of kernels (600: a full block and a part), each kernel's transform
+    /// is the one it gets alone, and so is each adjoint.
+    #[test]
+    fn weight_transforms_do_not_depend_on_the_blocks() {
+        let (co, ci) = (25, 24);
+        let g: Vec<f64> = uniform(&[co, ci, 3, 3], -1.0, 1.0, 102).flatten_all().unwrap().to_vec1().unwrap();
+        let du: Vec<f64> = uniform(&[36, co, ci], -1.0, 1.0, 103).flatten_all().unwrap().to_vec1().unwrap();
+        let (u, dw) = (weights(&g, co, ci), weights_adj(&du, co, ci));
+        let n = co * ci;
+        for k in 0..n {
+            let alone = weights(&g[9 * k..9 * k + 9], 1, 1);
+            assert!((0..36).all(|xi| u[xi * n + k] == alone[xi]), "kernel {k}");
+            let col: Vec<f64> = (0..36).map(|xi| du[xi * n + k]).collect();
+            assert_eq!(dw[9 * k..9 * k + 9], weights_adj(&col, 1, 1)[..], "kernel {k}'s adjoint");
+        }
     }
 }
