@@ -110,14 +110,16 @@ fn register(rec: &mut BTreeMap<String, Tensor>, io: &TensorFile, io_path: &Path,
     let sub = io.i64("align.subsets")?;
     let width = sub.shape.last().copied().unwrap_or(1);
     let subsets: Vec<Vec<usize>> = sub.data.chunks(width).map(|c| c.iter().map(|&i| i as usize).collect()).collect();
-    let hyps = hypotheses(&p, &q, &w, &subsets, weighted_procrustes);
     let dev = candle_core::Device::Cpu;
     let pairs: Vec<u32> = m.idx0.iter().zip(&m.idx1).map(|(&a, &b)| pair_key(a as u64, b as u64)).collect();
     rec.insert(MATCHED_PAIRS.into(), Tensor::new(pairs, &dev).map_err(&err)?);
     rec.insert("corr.weight".into(), Tensor::new(m.weight.clone(), &dev).map_err(&err)?);
     if let Some(seed) = recorded_seed(io, prefix, (&p0, &p1), &subsets)? {
-        let fit =
-            hyps.get(seed).ok_or_else(|| Error::format(io_path, format!("{prefix}align seed {seed} out of range")))?;
+        let subset = subsets
+            .get(seed)
+            .ok_or_else(|| Error::format(io_path, format!("{prefix}align seed {seed} out of range")))?;
+        // Only that subset's fit is compared, so only it is fitted.
+        let fit = &hypotheses(&p, &q, &w, std::slice::from_ref(subset), weighted_procrustes)[0];
         let rt = crate::geom::pose_3x4_row_major(fit).map(|x| x as f32);
         rec.insert("align.Rt".into(), Tensor::new(&rt, &dev).map_err(&err)?);
         rec.insert("align.corr_loss".into(), Tensor::new(&[corr_loss(fit, &p, &q, &w) as f32], &dev).map_err(&err)?);
