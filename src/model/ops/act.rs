@@ -2,7 +2,7 @@
 //! (its mask is x >= 0) and its leaky_relu, built from maximum/minimum, passes both branches
 //! there (1.1 x). Here the masks are x > 0, and each activation is one fused, parallel op.
 
-use super::{fwd1, fwd2, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -19,15 +19,14 @@ struct LeakyGrad(f64);
 
 /// out[i] = a[i] where x[i] > 0, else a[i] s, in parallel chunks.
 fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
-    let mut out = vec![T::zero(); a.len()];
-    out.par_chunks_mut(TASK).zip(a.par_chunks(TASK).zip(x.par_chunks(TASK))).for_each(|(o, (a, x))| {
+    par_zeroed(a.len(), TASK, |t, o| {
+        let (a, x) = (&a[t * TASK..][..o.len()], &x[t * TASK..][..o.len()]);
         // Both products, then a select: branch-free, so the loop vectorises.
         for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
             let neg = a * s;
             *o = if x > T::zero() { a } else { neg };
         }
-    });
-    out
+    })
 }
 
 impl Kernel1 for Leaky {

@@ -2,9 +2,8 @@
 //! and two interpolation-matrix products are slow for many small planes). Each output pixel
 //! blends four input taps; the backward scatters the gradient back along the same taps.
 
-use super::{fwd1, Kernel1, Real};
+use super::{fwd1, par_zeroed, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// Per output index along one axis: the two input taps and the weight of the second.
 fn taps(n: usize) -> Vec<(usize, usize, f64)> {
@@ -35,8 +34,8 @@ impl Kernel1 for Up2 {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (planes, h, w) = dims(shape)?;
         let (th, tw) = (taps(h), taps(w));
-        let mut out = vec![T::zero(); planes * 4 * h * w];
-        out.par_chunks_mut(4 * h * w).zip(x.par_chunks(h * w)).for_each(|(o, p)| {
+        let out = par_zeroed(planes * 4 * h * w, 4 * h * w, |plane, o| {
+            let p = &x[plane * h * w..][..h * w];
             for (i, &(r0, r1, ly)) in th.iter().enumerate() {
                 let (ly, hy) = (T::from_f64(ly), T::from_f64(1.0 - ly));
                 for (j, &(c0, c1, lx)) in tw.iter().enumerate() {
@@ -57,8 +56,8 @@ impl Kernel1 for Up2Bwd {
         let (h, w) = (self.h, self.w);
         let (planes, _, _) = dims(shape)?;
         let (th, tw) = (taps(h), taps(w));
-        let mut dx = vec![T::zero(); planes * h * w];
-        dx.par_chunks_mut(h * w).zip(g.par_chunks(4 * h * w)).for_each(|(d, gp)| {
+        let dx = par_zeroed(planes * h * w, h * w, |plane, d| {
+            let gp = &g[plane * 4 * h * w..][..4 * h * w];
             for (i, &(r0, r1, ly)) in th.iter().enumerate() {
                 let (ly, hy) = (T::from_f64(ly), T::from_f64(1.0 - ly));
                 for (j, &(c0, c1, lx)) in tw.iter().enumerate() {

@@ -4,7 +4,7 @@
 //! (shared/spec/candle-notes.md 3a). The stride-1, pad-1 3x3 layers, most of the network's
 //! arithmetic, take Winograd's algorithm instead ([`winograd`]).
 
-use super::{fwd2, Kernel2, Real};
+use super::{fwd2, par_zeroed_with, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -296,10 +296,12 @@ impl Kernel2 for Conv {
         if g.winograd() {
             return Ok((winograd::forward(&g, winograd::Tiles::new(&g), x, w), shape));
         }
-        let mut y = vec![T::zero(); g.b * g.co * g.np()];
-        y.par_chunks_mut(g.co * g.np())
-            .zip(x.par_chunks(g.x_len()))
-            .for_each_init(|| vec![T::zero(); g.tile_len()], |cols, (yb, xb)| fwd_image(&g, w, xb, yb, cols));
+        let y = par_zeroed_with(
+            g.b * g.co * g.np(),
+            g.co * g.np(),
+            || vec![T::zero(); g.tile_len()],
+            |cols, b, yb| fwd_image(&g, w, &x[b * g.x_len()..][..g.x_len()], yb, cols),
+        );
         Ok((y, shape))
     }
 }

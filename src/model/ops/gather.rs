@@ -2,7 +2,7 @@
 //! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
 //! here, since candle's scatter_add backward is broken on the CPU.
 
-use super::{fwd1, Kernel1, Real};
+use super::{fwd1, par_zeroed, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -13,6 +13,12 @@ fn rows_cols(shape: &Shape, what: &str) -> Result<(usize, usize)> {
         d => bail!("{what}: expected a [rows, channels] tensor, got {d:?}"),
     }
 }
+
+/// Rows per parallel task of [`GatherRows`].
+const GATHER_ROWS: usize = 256;
+/// Queries per parallel task of [`KpAggregate`]: their output rows (M C each) stay in cache
+/// between zeroing and the sums.
+const KP_QUERIES: usize = 16;
 
 /// out[i] = x[idx[i]] (zero for the shadow index); x is [M, C], out [len(idx), C].
 #[derive(Clone)]
@@ -30,15 +36,17 @@ struct ScatterRows {
 impl Kernel1 for GatherRows {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (m, c) = rows_cols(shape, "gather_rows")?;
-        let mut out = vec![T::zero(); self.idx.len() * c];
-        for (o, &j) in out.chunks_exact_mut(c.max(1)).zip(self.idx.iter()) {
-            let j = j as usize;
-            if j < m {
-                o.copy_from_slice(&x[j * c..(j + 1) * c]);
-            } else if j > m {
-                bail!("gather_rows: index {j} beyond the shadow index {m}");
-            }
+        if let Some(&j) = self.idx.iter().find(|&&j| j as usize > m) {
+            bail!("gather_rows: index {j} beyond the shadow index {m}");
         }
+        // Rows of the shadow stay zero.
+        let out = par_zeroed(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
+            for (o, &j) in o.chunks_exact_mut(c.max(1)).zip(&self.idx[t * GATHER_ROWS..]) {
+                if let Some(xr) = x.get(j as usize * c..(j as usize + 1) * c) {
+                    o.copy_from_slice(xr);
+                }
+            }
+        });
         Ok((out, Shape::from((self.idx.len(), c))))
     }
 }
@@ -104,8 +112,6 @@ impl GatherMax {
     fn reduce<T: Real>(&self, x: &[T], m: usize, c: usize, track: bool) -> (Vec<u32>, Vec<T>) {
         let n = self.idx.len() / self.k.max(1);
         let mut arg = vec![u32::MAX; if track { n * c } else { 0 }];
-        let mut best = vec![T::zero(); n * c];
-        let rows = best.par_chunks_mut(c.max(1)).enumerate();
         // The shadow neighbour reads this zero row.
         let zeros = vec![T::zero(); c];
         let each = |i: usize, b: &mut [T], mut a: Option<&mut [u32]>| {
@@ -124,11 +130,17 @@ impl GatherMax {
                 max_step::run(b, a.as_deref_mut(), xr, w);
             }
         };
-        if track {
-            rows.zip(arg.par_chunks_mut(c.max(1))).for_each(|((i, b), a)| each(i, b, Some(a)));
-        } else {
-            rows.for_each(|(i, b)| each(i, b, None));
+        if !track {
+            let best = par_zeroed(n * c, GATHER_ROWS * c, |t, b| {
+                for (r, b) in b.chunks_exact_mut(c.max(1)).enumerate() {
+                    each(t * GATHER_ROWS + r, b, None);
+                }
+            });
+            return (arg, best);
         }
+        let mut best = vec![T::zero(); n * c];
+        let rows = best.par_chunks_mut(c.max(1)).enumerate();
+        rows.zip(arg.par_chunks_mut(c.max(1))).for_each(|((i, b), a)| each(i, b, Some(a)));
         (arg, best)
     }
 }
@@ -343,10 +355,12 @@ impl Kernel1 for KpAggregate {
         let (k, m) = (self.k, self.m);
         let n = self.idx.len() / k.max(1);
         self.check(n)?;
-        let mut out = vec![T::zero(); n * m * c];
-        out.par_chunks_mut((m * c).max(1))
-            .enumerate()
-            .for_each_init(|| vec![0f32; k * m], |h, (i, o)| kernels::gather_query(self, i, x, rows, c, h, o));
+        let out = par_zeroed(n * m * c, KP_QUERIES * m * c, |t, o| {
+            let mut h = vec![0f32; k * m];
+            for (i, o) in o.chunks_exact_mut((m * c).max(1)).enumerate() {
+                kernels::gather_query(self, t * KP_QUERIES + i, x, rows, c, &mut h, o);
+            }
+        });
         Ok((out, Shape::from((n, m * c))))
     }
 }

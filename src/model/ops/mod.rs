@@ -30,6 +30,35 @@ pub(crate) trait Kernel2 {
     fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)>;
 }
 
+/// A `len`-long output made in parallel: chunk t (`chunk` values, the last one shorter) is
+/// zeroed and handed to f(t, chunk). Zeroing inside the task, instead of a `vec![0; len]`
+/// up front, spreads it over the threads and leaves the chunk in cache for f: the serial
+/// memset of large outputs was ~8 % of a features run (docs/BENCHMARKS.md).
+pub(crate) fn par_zeroed<T: Real>(len: usize, chunk: usize, f: impl Fn(usize, &mut [T]) + Sync) -> Vec<T> {
+    par_zeroed_with(len, chunk, || (), |_, t, c| f(t, c))
+}
+
+/// [`par_zeroed`] with per-worker scratch from `init` (rayon's `for_each_init`).
+pub(crate) fn par_zeroed_with<T: Real, S>(
+    len: usize,
+    chunk: usize,
+    init: impl Fn() -> S + Sync + Send,
+    f: impl Fn(&mut S, usize, &mut [T]) + Sync,
+) -> Vec<T> {
+    use rayon::prelude::*;
+    use std::mem::MaybeUninit;
+    let mut v: Vec<T> = Vec::with_capacity(len);
+    v.spare_capacity_mut()[..len].par_chunks_mut(chunk.max(1)).enumerate().for_each_init(init, |s, (t, c)| {
+        c.fill(MaybeUninit::new(T::zero()));
+        // SAFETY: every element of c was initialised just above; MaybeUninit<T> has T's layout.
+        f(s, t, unsafe { &mut *(c as *mut [MaybeUninit<T>] as *mut [T]) });
+    });
+    // SAFETY: the chunks cover 0..len and each was initialised (a panic in f unwinds past
+    // this, leaving the length 0).
+    unsafe { v.set_len(len) };
+    v
+}
+
 pub(crate) fn fwd1<K: Kernel1>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
     match s {
         CpuStorage::F32(_) => k.run(slice::<f32>(s, l)?, l.shape()).map(|(v, sh)| (CpuStorage::F32(v), sh)),
@@ -63,3 +92,20 @@ pub mod gather;
 #[cfg(test)]
 pub(crate) mod gradcheck;
 pub mod norm;
+
+#[cfg(test)]
+mod tests {
+    /// Every chunk arrives zeroed, the last one short, and the output holds what f wrote.
+    #[test]
+    fn par_zeroed_hands_out_zeroed_chunks_covering_the_output() {
+        let v: Vec<f64> = super::par_zeroed(10, 4, |t, c| {
+            assert!(c.iter().all(|&x| x == 0.0), "chunk {t} not zeroed");
+            assert_eq!(c.len(), if t == 2 { 2 } else { 4 }, "chunk {t}");
+            for (i, x) in c.iter_mut().enumerate() {
+                *x = (t * 4 + i) as f64;
+            }
+        });
+        assert_eq!(v, (0..10).map(|i| i as f64).collect::<Vec<_>>());
+        assert!(super::par_zeroed::<f32>(0, 4, |_, _| panic!("no chunk of an empty output")).is_empty());
+    }
+}

@@ -7,7 +7,7 @@
 //! values. BatchNorm [S, C, H, W] is G groups of O = S / G images with I = H W; the instance
 //! norm's [N, C] rows are G = 1, O = N, I = 1.
 
-use super::{fwd1, fwd2, slice, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -122,30 +122,28 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> 
     // One array per coefficient, so that a row of channels is a vector operation.
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
     let (slab, per) = (d.c * d.i, d.slabs());
-    let mut out = vec![T::zero(); d.len()];
-    out.par_chunks_mut(slab * per).zip(u.par_chunks(slab * per)).zip(v.par_chunks(slab * per)).enumerate().for_each(
-        |(task, ((ot, ut), vt))| {
-            let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
-            for (j, ((os, us), vs)) in slabs.enumerate() {
-                let gc0 = (task * per + j) / d.o * d.c;
-                let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
-                if d.i == 1 {
-                    let vals = os.iter_mut().zip(us.iter().zip(vs));
-                    for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                        *o = k0 * a + k1 * b + k2;
-                    }
-                    continue;
+    let task_len = slab * per;
+    par_zeroed(d.len(), task_len, |task, ot| {
+        let (ut, vt) = (&u[task * task_len..][..ot.len()], &v[task * task_len..][..ot.len()]);
+        let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
+        for (j, ((os, us), vs)) in slabs.enumerate() {
+            let gc0 = (task * per + j) / d.o * d.c;
+            let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
+            if d.i == 1 {
+                let vals = os.iter_mut().zip(us.iter().zip(vs));
+                for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                    *o = k0 * a + k1 * b + k2;
                 }
-                let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
-                for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                    for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                        *o = k0 * a + k1 * b + k2;
-                    }
+                continue;
+            }
+            let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
+            for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
+                    *o = k0 * a + k1 * b + k2;
                 }
             }
-        },
-    );
-    out
+        }
+    })
 }
 
 /// Mean and biased variance per (g, c): [2, G, C]. One pass of sums shifted by the plane's

@@ -11,6 +11,7 @@
 //! chunks of tile rows so that a chunk stays in cache between its transforms and gemms.
 
 use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
+use crate::model::ops::par_zeroed_with;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -478,11 +479,12 @@ fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs
 pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], w: &[T]) -> Vec<T> {
     let u = weights(w, t.co, t.ci);
     let par = g.par();
-    let mut y = vec![T::zero(); g.b * g.co * g.np()];
-    y.par_chunks_mut(g.co * g.np())
-        .zip(x.par_chunks(g.x_len()))
-        .for_each_init(|| Bufs::new(&t, false), |s, (yb, xb)| fwd_image(&t, &u, xb, yb, s, par));
-    y
+    par_zeroed_with(
+        g.b * g.co * g.np(),
+        g.co * g.np(),
+        || Bufs::new(&t, false),
+        |s, b, yb| fwd_image(&t, &u, &x[b * g.x_len()..][..g.x_len()], yb, s, par),
+    )
 }
 
 /// dX (into `dx`, overwritten) and dW (into `dw`) of [`forward`]. Each image's dU is kept
