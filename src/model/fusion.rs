@@ -5,6 +5,7 @@ use super::batch::{Level, Table};
 use super::kpconv::Unary;
 use super::ops::act::relu;
 use super::ops::gather::{gather_max, gather_rows};
+use super::ops::layout::swap_last;
 use super::visual::{BatchNorm, Conv2d, ConvInit};
 use super::Ctx;
 use candle_core::{Result, Tensor};
@@ -13,13 +14,13 @@ use candle_nn::VarBuilder;
 /// [S, C, H, W] -> [S H W, C] (slot-major pixel rows, as the cross-modal tables index them).
 pub fn image_rows(x: &Tensor) -> Result<Tensor> {
     let (s, c, h, w) = x.dims4()?;
-    x.reshape((s, c, h * w))?.transpose(1, 2)?.contiguous()?.reshape((s * h * w, c))
+    swap_last(&x.reshape((s, c, h * w))?)?.reshape((s * h * w, c))
 }
 
 /// The inverse of [`image_rows`].
 pub fn rows_image(x: &Tensor, s: usize, h: usize, w: usize) -> Result<Tensor> {
     let c = x.dim(1)?;
-    x.reshape((s, h * w, c))?.transpose(1, 2)?.contiguous()?.reshape((s, c, h, w))
+    swap_last(&x.reshape((s, h * w, c))?)?.reshape((s, c, h, w))
 }
 
 /// Geometric -> visual: gather each pixel's nearest point feature, unary to the image

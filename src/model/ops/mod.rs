@@ -91,6 +91,7 @@ pub mod conv;
 pub mod gather;
 #[cfg(test)]
 pub(crate) mod gradcheck;
+pub mod layout;
 pub mod norm;
 
 #[cfg(test)]
