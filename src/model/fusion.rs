@@ -11,7 +11,8 @@ use super::Ctx;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-/// [S, C, H, W] -> [S H W, C] (slot-major pixel rows, as the cross-modal tables index them).
+/// [S, C, H, W] -> [S H W, C] (slot-major pixel rows, as the cross-modal tables index them);
+/// f32 or f64, as every op of the network.
 pub fn image_rows(x: &Tensor) -> Result<Tensor> {
     let (s, c, h, w) = x.dims4()?;
     swap_last(&x.reshape((s, c, h * w))?)?.reshape((s * h * w, c))

@@ -2,7 +2,7 @@
 //! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
 //! here, since candle's scatter_add backward is broken on the CPU.
 
-use super::{fwd1, par_zeroed, Kernel1, Real};
+use super::{fwd1, par_zeroed, par_zeroed_with, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -14,7 +14,7 @@ fn rows_cols(shape: &Shape, what: &str) -> Result<(usize, usize)> {
     }
 }
 
-/// Rows per parallel task of [`GatherRows`].
+/// Rows per parallel task of [`GatherRows`] and of [`GatherMax`] in forward.
 const GATHER_ROWS: usize = 256;
 /// Queries per parallel task of [`KpAggregate`]: their output rows (M C each) stay in cache
 /// between zeroing and the sums.
@@ -42,8 +42,8 @@ impl Kernel1 for GatherRows {
         // Rows of the shadow stay zero.
         let out = par_zeroed(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
             for (o, &j) in o.chunks_exact_mut(c.max(1)).zip(&self.idx[t * GATHER_ROWS..]) {
-                if let Some(xr) = x.get(j as usize * c..(j as usize + 1) * c) {
-                    o.copy_from_slice(xr);
+                if (j as usize) < m {
+                    o.copy_from_slice(&x[j as usize * c..][..c]);
                 }
             }
         });
@@ -139,8 +139,10 @@ impl GatherMax {
             return (arg, best);
         }
         let mut best = vec![T::zero(); n * c];
-        let rows = best.par_chunks_mut(c.max(1)).enumerate();
-        rows.zip(arg.par_chunks_mut(c.max(1))).for_each(|((i, b), a)| each(i, b, Some(a)));
+        best.par_chunks_mut(c.max(1))
+            .enumerate()
+            .zip(arg.par_chunks_mut(c.max(1)))
+            .for_each(|((i, b), a)| each(i, b, Some(a)));
         (arg, best)
     }
 }
@@ -355,12 +357,16 @@ impl Kernel1 for KpAggregate {
         let (k, m) = (self.k, self.m);
         let n = self.idx.len() / k.max(1);
         self.check(n)?;
-        let out = par_zeroed(n * m * c, KP_QUERIES * m * c, |t, o| {
-            let mut h = vec![0f32; k * m];
-            for (i, o) in o.chunks_exact_mut((m * c).max(1)).enumerate() {
-                kernels::gather_query(self, t * KP_QUERIES + i, x, rows, c, &mut h, o);
-            }
-        });
+        let out = par_zeroed_with(
+            n * m * c,
+            KP_QUERIES * m * c,
+            || vec![0f32; k * m],
+            |h, t, o| {
+                for (i, o) in o.chunks_exact_mut((m * c).max(1)).enumerate() {
+                    kernels::gather_query(self, t * KP_QUERIES + i, x, rows, c, h, o);
+                }
+            },
+        );
         Ok((out, Shape::from((n, m * c))))
     }
 }

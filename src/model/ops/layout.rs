@@ -5,8 +5,8 @@
 use super::{fwd1, par_zeroed, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-/// Output rows [of A values] per parallel task: a task's output stays in L1 while its
-/// inputs are read along rows of B.
+/// Output rows (of A values each) per parallel task: the task reads its input in runs of up
+/// to this many consecutive values of a row of B.
 const ROWS: usize = 32;
 
 /// [S, A, B] -> [S, B, A]; its backward is the same op with A and B swapped.
@@ -17,9 +17,14 @@ impl Kernel1 for SwapLast {
         let &[s, a, b] = shape.dims() else { bail!("swap_last: expected [S, A, B], got {:?}", shape.dims()) };
         let out = par_zeroed(s * a * b, ROWS * a, |t, o| {
             // Output row r is (plane, column) = divmod(t ROWS + r, B); it reads x[plane, :, column].
-            let base: Vec<usize> = (t * ROWS..t * ROWS + o.len() / a.max(1)).map(|r| r / b * a * b + r % b).collect();
+            let mut base = [0usize; ROWS];
+            let rows = o.len() / a;
+            for (r, at) in base[..rows].iter_mut().enumerate() {
+                let g = t * ROWS + r;
+                *at = g / b * a * b + g % b;
+            }
             for ai in 0..a {
-                for (r, &at) in base.iter().enumerate() {
+                for (r, &at) in base[..rows].iter().enumerate() {
                     o[r * a + ai] = x[at + ai * b];
                 }
             }
@@ -40,7 +45,7 @@ impl CustomOp1 for SwapLast {
     }
 }
 
-/// x [S, A, B] as [S, B, A], contiguous (`transpose(1, 2)` then `contiguous`).
+/// x [S, A, B] as [S, B, A], contiguous (`transpose(1, 2)` then `contiguous`); f32 or f64.
 pub fn swap_last(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(SwapLast)
 }

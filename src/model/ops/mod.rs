@@ -1,6 +1,6 @@
 //! Custom candle ops with analytic backward passes, for what candle 0.11 lacks or gets wrong on
 //! the CPU (shared/spec/candle-notes.md): neighbour gathers and reductions, bilinear
-//! up-sampling, im2col convolution. Every kernel is generic over f32 and f64, so that each
+//! up-sampling, im2col convolution, and a parallel transpose. Every kernel is generic over f32 and f64, so that each
 //! op's gradient test runs in f64 against central differences (`gradcheck`).
 
 use candle_core::backend::BackendStorage;
@@ -30,10 +30,10 @@ pub(crate) trait Kernel2 {
     fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)>;
 }
 
-/// A `len`-long output made in parallel: chunk t (`chunk` values, the last one shorter) is
-/// zeroed and handed to f(t, chunk). Zeroing inside the task, instead of a `vec![0; len]`
-/// up front, spreads it over the threads and leaves the chunk in cache for f: the serial
-/// memset of large outputs was ~8 % of a features run (docs/BENCHMARKS.md).
+/// A `len`-long output made in parallel: chunk t (`chunk` values, at least 1; the last may
+/// be shorter) is zeroed and handed to f(t, chunk). Zeroing inside the task, instead of a
+/// `vec![0; len]` up front, spreads it over the threads and leaves the chunk in cache for f:
+/// the serial memset of large outputs was ~8 % of a features run (docs/BENCHMARKS.md).
 pub(crate) fn par_zeroed<T: Real>(len: usize, chunk: usize, f: impl Fn(usize, &mut [T]) + Sync) -> Vec<T> {
     par_zeroed_with(len, chunk, || (), |_, t, c| f(t, c))
 }

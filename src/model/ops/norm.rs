@@ -218,6 +218,7 @@ struct Affine {
 
 impl Kernel2 for Affine {
     fn run<T: Real>(&self, u: &[T], su: &Shape, v: &[T], sv: &Shape) -> Result<(Vec<T>, Shape)> {
+        self.d.check(su, "channel affine")?;
         self.d.check(sv, "channel affine")?;
         Ok((channel_affine(self.d, u, v, &self.k), su.clone()))
     }
