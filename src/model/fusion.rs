@@ -3,7 +3,6 @@
 
 use super::batch::{Level, Table};
 use super::kpconv::Unary;
-use super::ops::act::relu;
 use super::ops::gather::{gather_max, gather_rows};
 use super::ops::layout::swap_last;
 use super::visual::{BatchNorm, Conv2d, ConvInit};
@@ -46,7 +45,7 @@ impl G2v {
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
         let cat = Tensor::cat(&[feat_i, &rows_image(&mapped, s, h, w)?], 1)?;
-        let fused = relu(&self.conv.forward_bn(&cat, &self.bn, ctx)?)?;
+        let fused = self.conv.forward_bn(&cat, &self.bn, Some(0.0), ctx)?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);
         Ok(fused)
     }

@@ -2,9 +2,11 @@
 //! instance norm, ResNet bottlenecks, strided blocks and nearest up-sampling.
 
 use super::batch::{Level, Table};
+use super::ops::act::add_leaky;
 use super::ops::gather::{gather_max, gather_rows, Influences, KpAggregate};
+use super::ops::norm::div_rows;
 use super::params::KERNEL_POINTS;
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use std::sync::Arc;
 
@@ -14,13 +16,10 @@ const LEAKY: f64 = 0.1;
 const IN_EPS: f64 = 1e-5;
 
 /// The reference's "batch norm" of point features: InstanceNorm1d over all rows of the
-/// stacked batch, per channel (biased variance, no affine).
-pub fn instance_norm(x: &Tensor) -> Result<Tensor> {
-    super::ops::norm::instance_norm_rows(x, IN_EPS)
-}
-
-pub fn leaky(x: &Tensor) -> Result<Tensor> {
-    super::ops::act::leaky_relu(x, LEAKY)
+/// stacked batch, per channel (biased variance, no affine), then LeakyReLU(0.1) if `leaky`
+/// (one fused op).
+pub fn instance_norm(x: &Tensor, leaky: bool) -> Result<Tensor> {
+    super::ops::norm::instance_norm_rows(x, IN_EPS, leaky.then_some(LEAKY))
 }
 
 /// A bias-free Linear, PyTorch layout [out, in], default init U(+-1/sqrt(in)).
@@ -59,12 +58,7 @@ impl Unary {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = instance_norm(&self.lin.forward(x)?)?;
-        if self.relu {
-            leaky(&y)
-        } else {
-            Ok(y)
-        }
+        instance_norm(&self.lin.forward(x)?, self.relu)
     }
 }
 
@@ -92,10 +86,8 @@ impl KpConv {
     pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
         let infl = Arc::new(Geometry::new(queries, supports, t, &self.kernel, self.extent));
         let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
-        let agg = x.contiguous()?.apply_op1(op)?;
-        let y = agg.matmul(&self.w)?;
-        let counts = positive_counts(x, t)?;
-        y.broadcast_div(&Tensor::from_vec(counts, (queries.len(), 1), &Device::Cpu)?.to_dtype(x.dtype())?)
+        let y = x.contiguous()?.apply_op1(op)?.matmul(&self.w)?;
+        div_rows(&y, positive_counts(x, t)?)
     }
 }
 
@@ -185,7 +177,7 @@ impl Simple {
     }
 
     pub fn forward(&self, x: &Tensor, lv: &Level) -> Result<Tensor> {
-        leaky(&instance_norm(&self.conv.forward(x, &lv.points, &lv.points, &lv.conv)?)?)
+        instance_norm(&self.conv.forward(x, &lv.points, &lv.points, &lv.conv)?, true)
     }
 }
 
@@ -228,12 +220,12 @@ impl Resnetb {
             (true, None) => candle_core::bail!("strided block needs the next level"),
             (false, _) => (self.conv.forward(&y, &lv.points, &lv.points, &lv.conv)?, x.clone()),
         };
-        let y = self.unary2.forward(&leaky(&instance_norm(&y)?)?)?;
+        let y = self.unary2.forward(&instance_norm(&y, true)?)?;
         let short = match &self.shortcut {
             Some(u) => u.forward(&short)?,
             None => short,
         };
-        leaky(&(y + short)?)
+        add_leaky(&y, &short, LEAKY)
     }
 }
 

@@ -1,7 +1,7 @@
 //! The visual branch (reference.md 3.1): a ResNet18 encoder without max pooling and a
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
-use super::ops::act::{prelu, relu};
+use super::ops::act::{add_leaky, leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x;
 use super::ops::norm::batch_norm_train;
 use super::{BnMode, Ctx};
@@ -14,6 +14,14 @@ pub struct Conv2d {
     b: Option<Tensor>,
     stride: usize,
     pad: usize,
+}
+
+/// y, then a leaky ReLU of slope `act` if given.
+fn with_act(y: Tensor, act: Option<f64>) -> Result<Tensor> {
+    match act {
+        Some(s) => leaky_relu(&y, s),
+        None => Ok(y),
+    }
 }
 
 /// How a conv layer was initialised in the reference: torchvision's ResNet layers use
@@ -59,10 +67,11 @@ impl Conv2d {
         }
     }
 
-    /// This conv, then `bn`. With running statistics the norm is an affine map per channel:
-    /// its scale goes into the weights and its shift into the bias, so that the output is
-    /// passed over once (the bias) instead of twice or, with a conv bias, three times.
-    pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, ctx: &Ctx) -> Result<Tensor> {
+    /// This conv, then `bn`, then a leaky ReLU of slope `act` if given (0: ReLU). With
+    /// running statistics the norm is an affine map per channel: its scale goes into the
+    /// weights and its shift into the bias, so that the output is passed over once (the bias)
+    /// instead of twice or, with a conv bias, three times.
+    pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
         match ctx.bn {
             BnMode::Eval => {
                 let (scale, shift) = bn.eval_affine()?;
@@ -71,9 +80,15 @@ impl Conv2d {
                     Some(b) => ((b * &scale)? + shift)?,
                     None => shift,
                 };
-                super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift.reshape((1, (), 1, 1))?)
+                let y = super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift.reshape((
+                    1,
+                    (),
+                    1,
+                    1,
+                ))?)?;
+                with_act(y, act)
             }
-            BnMode::Batch => bn.forward(&self.forward(x)?, ctx),
+            BnMode::Batch => bn.forward(&self.forward(x)?, act, ctx),
         }
     }
 }
@@ -110,17 +125,19 @@ impl BatchNorm {
         Ok((scale, shift))
     }
 
-    pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
+    /// The norm, then a leaky ReLU of slope `act` if given (in batch mode one fused op).
+    pub fn forward(&self, x: &Tensor, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
         let (s, c, h, w) = x.dims4()?;
         let per = |t: &Tensor| t.reshape((1, c, 1, 1));
         match ctx.bn {
             BnMode::Eval => {
                 let (scale, shift) = self.eval_affine()?;
-                x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)
+                let y = x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)?;
+                with_act(y, act)
             }
             BnMode::Batch => {
                 let g = ctx.views_per_pair;
-                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, g, BN_EPS)?;
+                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, g, BN_EPS, act)?;
                 if ctx.training {
                     self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
                 }
@@ -167,12 +184,7 @@ impl ConvBlock {
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
-        let y = self.conv.forward_bn(x, &self.bn, ctx)?;
-        if self.relu {
-            relu(&y)
-        } else {
-            Ok(y)
-        }
+        self.conv.forward_bn(x, &self.bn, self.relu.then_some(0.0), ctx)
     }
 }
 
@@ -204,13 +216,13 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
-        let y = relu(&self.conv1.forward_bn(x, &self.bn1, ctx)?)?;
-        let y = self.conv2.forward_bn(&y, &self.bn2, ctx)?;
+        let y = self.conv1.forward_bn(x, &self.bn1, Some(0.0), ctx)?;
+        let y = self.conv2.forward_bn(&y, &self.bn2, None, ctx)?;
         let short = match &self.downsample {
-            Some((conv, bn)) => conv.forward_bn(x, bn, ctx)?,
+            Some((conv, bn)) => conv.forward_bn(x, bn, None, ctx)?,
             None => x.clone(),
         };
-        relu(&(y + short)?)
+        add_leaky(&y, &short, 0.0)
     }
 }
 
@@ -247,7 +259,7 @@ impl UpBlock {
     /// Returns the interpolated map too (a recorded intermediate of the reference).
     pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
         let up = upsample_bilinear2x(coarse)?;
-        let y = self.conv.forward_bn(&Tensor::cat(&[&up, skip], 1)?, &self.bn, ctx)?;
+        let y = self.conv.forward_bn(&Tensor::cat(&[&up, skip], 1)?, &self.bn, None, ctx)?;
         Ok((prelu(&y, &self.slope)?, up))
     }
 }
@@ -279,7 +291,10 @@ mod tests {
         let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
         for bias in [true, false] {
             let conv = Conv2d::new(3, 5, 3, 1, bias, ConvInit::Default, &vb.pp("c")).unwrap();
-            let ways = [conv.forward_bn(&x, &bn, &ctx).unwrap(), bn.forward(&conv.forward(&x).unwrap(), &ctx).unwrap()];
+            let ways = [
+                conv.forward_bn(&x, &bn, None, &ctx).unwrap(),
+                bn.forward(&conv.forward(&x).unwrap(), None, &ctx).unwrap(),
+            ];
             assert!(max((&ways[0] - &ways[1]).unwrap()) < 1e-12 * max(ways[1].clone()), "bias {bias}");
             let grads: Vec<_> =
                 ways.iter().map(|y| (y * &cot).unwrap().sum_all().unwrap().backward().unwrap()).collect();

@@ -17,16 +17,33 @@ struct Leaky(f64);
 /// The backward of [`Leaky`] on (dy, x): dy where x > 0, else dy s.
 struct LeakyGrad(f64);
 
+/// a where x > 0, else a s: both products, then a select, branch-free so that loops of it
+/// vectorise. Every activation here and the fused ones elsewhere use this one formula.
+#[inline(always)]
+pub(super) fn leak<T: Real>(a: T, x: T, s: T) -> T {
+    let neg = a * s;
+    if x > T::zero() {
+        a
+    } else {
+        neg
+    }
+}
+
 /// out[i] = a[i] where x[i] > 0, else a[i] s, in parallel chunks.
 fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
     par_zeroed(a.len(), TASK, |t, o| {
         let (a, x) = (&a[t * TASK..][..o.len()], &x[t * TASK..][..o.len()]);
-        // Both products, then a select: branch-free, so the loop vectorises.
         for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
-            let neg = a * s;
-            *o = if x > T::zero() { a } else { neg };
+            *o = leak(a, x, s);
         }
     })
+}
+
+/// The gradient of a fused op whose last step was a leaky ReLU of slope s >= 0, from its
+/// output y: y > 0 exactly where the activation's input was (s >= 0 keeps the sign, relu's
+/// -0 included), so the mask needs no copy of that input.
+pub(super) fn leaky_grad(g: &Tensor, y: &Tensor, s: f64) -> Result<Tensor> {
+    g.contiguous()?.apply_op2_no_bwd(y, &LeakyGrad(s))
 }
 
 impl Kernel1 for Leaky {
@@ -120,10 +137,49 @@ impl CustomOp2 for Prelu {
     }
 }
 
-pub fn relu(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Leaky(0.0))
+/// leaky_relu(a + b, s) as one op with one output to keep (residual joins).
+struct AddLeaky(f64);
+
+impl Kernel2 for AddLeaky {
+    fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
+        if sa != sb {
+            bail!("add + leaky relu: shapes {sa:?} and {sb:?}");
+        }
+        let s = T::from_f64(self.0);
+        let out = par_zeroed(a.len(), TASK, |t, o| {
+            let (a, b) = (&a[t * TASK..][..o.len()], &b[t * TASK..][..o.len()]);
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                let v = a + b;
+                *o = leak(v, v, s);
+            }
+        });
+        Ok((out, sa.clone()))
+    }
 }
 
+impl CustomOp2 for AddLeaky {
+    fn name(&self) -> &'static str {
+        "add_leaky_relu"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+    fn bwd(&self, _a: &Tensor, _b: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = leaky_grad(g, y, self.0)?;
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+/// leaky_relu(a + b, slope) (slope >= 0; 0 is relu), bit for bit as the two ops, with one
+/// intermediate fewer in the graph.
+pub fn add_leaky(a: &Tensor, b: &Tensor, slope: f64) -> Result<Tensor> {
+    if !(slope >= 0.0) {
+        bail!("add_leaky: slope {slope} must be >= 0 (the backward reads the mask from the output)");
+    }
+    a.contiguous()?.apply_op2(&b.contiguous()?, AddLeaky(slope))
+}
+
+/// Leaky ReLU of slope `slope`; 0 is ReLU.
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Leaky(slope))
 }
@@ -144,7 +200,7 @@ mod tests {
         let x = Var::new(&[-2.0f64, 0.0, 3.0], &Device::Cpu).unwrap();
         let a = Var::new(&[0.25f64], &Device::Cpu).unwrap();
         let cases: [(Box<dyn Fn(&Tensor) -> Tensor>, [f64; 3], [f64; 3]); 3] = [
-            (Box::new(|t| relu(t).unwrap()), [0.0, 0.0, 3.0], [0.0, 0.0, 1.0]),
+            (Box::new(|t| leaky_relu(t, 0.0).unwrap()), [0.0, 0.0, 3.0], [0.0, 0.0, 1.0]),
             (Box::new(|t| leaky_relu(t, 0.1).unwrap()), [-0.2, 0.0, 3.0], [0.1, 0.1, 1.0]),
             (Box::new(|t| prelu(t, a.as_tensor()).unwrap()), [-0.5, 0.0, 3.0], [0.25, 0.25, 1.0]),
         ];
@@ -155,7 +211,7 @@ mod tests {
             assert_eq!(g.get(&x).unwrap().to_vec1::<f64>().unwrap(), grad);
         }
         // relu keeps -0 for a negative input, as x * mask did.
-        assert!(relu(x.as_tensor()).unwrap().to_vec1::<f64>().unwrap()[0].is_sign_negative());
+        assert!(leaky_relu(x.as_tensor(), 0.0).unwrap().to_vec1::<f64>().unwrap()[0].is_sign_negative());
         // d prelu / d slope = sum of the negative inputs.
         let g = prelu(x.as_tensor(), a.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
         assert_eq!(g.get(&a).unwrap().to_vec1::<f64>().unwrap(), vec![-2.0]);
@@ -170,6 +226,38 @@ mod tests {
         let x = (x * signs).unwrap();
         check(&[x.clone()], |t| leaky_relu(&t[0], 0.1), 20, 1e-6);
         check(&[x, Tensor::new(&[0.3f64], &Device::Cpu).unwrap()], |t| prelu(&t[0], &t[1]), 20, 1e-6);
+    }
+
+    /// The fused residual join gives the bits of the add followed by the activation, its
+    /// value and both gradients, across parallel chunks; and it refuses a negative slope.
+    #[test]
+    fn add_leaky_equals_add_then_leaky_relu_bit_for_bit() {
+        let n = 2 * TASK + 7;
+        let a = uniform(&[n], -1.0, 1.0, 6).to_dtype(candle_core::DType::F32).unwrap();
+        let b = uniform(&[n], -1.0, 1.0, 7).to_dtype(candle_core::DType::F32).unwrap();
+        let c = uniform(&[n], -1.0, 1.0, 8).to_dtype(candle_core::DType::F32).unwrap();
+        for slope in [0.0, 0.1] {
+            let run = |f: &dyn Fn(&Tensor, &Tensor) -> Tensor| -> Vec<Vec<u32>> {
+                let (va, vb) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
+                let y = f(va.as_tensor(), vb.as_tensor());
+                let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+                [y, g.get(&va).unwrap().clone(), g.get(&vb).unwrap().clone()]
+                    .iter()
+                    .map(|t| t.to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+                    .collect()
+            };
+            let fused = run(&|a, b| add_leaky(a, b, slope).unwrap());
+            let apart = run(&|a, b| leaky_relu(&(a + b).unwrap(), slope).unwrap());
+            assert_eq!(fused, apart, "slope {slope}");
+        }
+        check(
+            &[uniform(&[30], -1.0, 1.0, 9), uniform(&[30], -1.0, 1.0, 10)],
+            |t| add_leaky(&t[0], &t[1], 0.1),
+            20,
+            1e-6,
+        );
+        assert!(add_leaky(&a, &b, -0.1).is_err());
+        assert!(add_leaky(&a, &b.narrow(0, 0, 10).unwrap(), 0.1).is_err());
     }
 
     /// Over several parallel chunks: values and the slope's gradient against direct sums.

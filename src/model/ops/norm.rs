@@ -7,6 +7,7 @@
 //! values. BatchNorm [S, C, H, W] is G groups of O = S / G images with I = H W; the instance
 //! norm's [N, C] rows are G = 1, O = N, I = 1.
 
+use super::act::{leak, leaky_grad};
 use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -117,12 +118,14 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64;
     s
 }
 
-/// out = k0 u + k1 v + k2, with the coefficients k of the value's (g, c).
-fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> {
+/// out = k0 u + k1 v + k2, with the coefficients k of the value's (g, c), then a leaky ReLU
+/// of slope `act` if one is given (on each slab while it is in cache).
+fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], act: Option<f64>) -> Vec<T> {
     // One array per coefficient, so that a row of channels is a vector operation.
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
     let (slab, per) = (d.c * d.i, d.slabs());
     let task_len = slab * per;
+    let act = act.map(T::from_f64);
     par_zeroed(d.len(), task_len, |task, ot| {
         let (ut, vt) = (&u[task * task_len..][..ot.len()], &v[task * task_len..][..ot.len()]);
         let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
@@ -134,12 +137,17 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]]) -> Vec<T> 
                 for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
                     *o = k0 * a + k1 * b + k2;
                 }
-                continue;
+            } else {
+                let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
+                for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                    for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
+                        *o = k0 * a + k1 * b + k2;
+                    }
+                }
             }
-            let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
-            for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                    *o = k0 * a + k1 * b + k2;
+            if let Some(s) = act {
+                for o in os.iter_mut() {
+                    *o = leak(*o, *o, s);
                 }
             }
         }
@@ -220,7 +228,7 @@ impl Kernel2 for Affine {
     fn run<T: Real>(&self, u: &[T], su: &Shape, v: &[T], sv: &Shape) -> Result<(Vec<T>, Shape)> {
         self.d.check(su, "channel affine")?;
         self.d.check(sv, "channel affine")?;
-        Ok((channel_affine(self.d, u, v, &self.k), su.clone()))
+        Ok((channel_affine(self.d, u, v, &self.k, None), su.clone()))
     }
 }
 
@@ -234,11 +242,13 @@ impl candle_core::CustomOp2 for Affine {
 }
 
 /// y = (x - mean) / sqrt(var + eps) weight + bias on (x, weight [C], bias [C]), the
-/// statistics given (from [`Moments`], as mean then var per (g, c)).
+/// statistics given (from [`Moments`], as mean then var per (g, c)); then, with `act`, a
+/// leaky ReLU of that slope (>= 0), so that the graph holds one tensor instead of two.
 struct Normalise {
     d: Dims,
     eps: f64,
     stats: Arc<Vec<f64>>,
+    act: Option<f64>,
 }
 
 impl Normalise {
@@ -262,7 +272,7 @@ impl Normalise {
                 [scale, 0.0, WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
             })
             .collect();
-        Ok((channel_affine(self.d, x, x, &k), sx.clone()))
+        Ok((channel_affine(self.d, x, x, &k, self.act), sx.clone()))
     }
 }
 
@@ -298,11 +308,14 @@ impl CustomOp3 for Normalise {
         x: &Tensor,
         w: &Tensor,
         _b: &Tensor,
-        _y: &Tensor,
+        y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (d, dtype) = (self.d, x.dtype());
-        let dy = dy.contiguous()?;
+        let dy = match self.act {
+            Some(s) => leaky_grad(dy, y, s)?,
+            None => dy.contiguous()?,
+        };
         let mean = Arc::new(self.mean().to_vec());
         let sums: Vec<f64> = dy
             .apply_op2_no_bwd(x, &GradSums { d, mean: mean.clone() })?
@@ -331,37 +344,86 @@ impl CustomOp3 for Normalise {
 }
 
 /// Statistics, then the normalisation op holding them.
-fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64) -> Result<(Tensor, Tensor)> {
+fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64, act: Option<f64>) -> Result<(Tensor, Tensor)> {
+    if act.is_some_and(|s| !(s >= 0.0)) {
+        bail!("channel norm: activation slope {act:?} must be >= 0 (the backward reads the mask from the output)");
+    }
     let x = x.contiguous()?;
     let stats = x.apply_op1_no_bwd(&Moments(d))?;
-    let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?) };
+    let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?), act };
     Ok((x.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?, stats))
 }
 
 /// Per-channel normalisation of x [N, C] over all N rows (biased variance, no affine): the
-/// reference's InstanceNorm1d applied to the stacked point batch.
-pub fn instance_norm_rows(x: &Tensor, eps: f64) -> Result<Tensor> {
+/// reference's InstanceNorm1d applied to the stacked point batch; then, with `act`, a leaky
+/// ReLU of that slope (>= 0), bit for bit as the separate op.
+pub fn instance_norm_rows(x: &Tensor, eps: f64, act: Option<f64>) -> Result<Tensor> {
     let (n, c) = x.dims2()?;
     let (ones, zeros) = (Tensor::ones(c, x.dtype(), x.device())?, Tensor::zeros(c, x.dtype(), x.device())?);
-    Ok(normalise(x, &ones, &zeros, Dims { g: 1, o: n, c, i: 1 }, eps)?.0)
+    Ok(normalise(x, &ones, &zeros, Dims { g: 1, o: n, c, i: 1 }, eps, act)?.0)
 }
 
 /// BatchNorm2d of x [S, C, H, W] with batch statistics taken separately for each of `groups`
-/// consecutive groups of S / groups images, then weight [C] and bias [C]. Returns y and the
-/// statistics used, mean and biased variance, each [groups, C] (no gradient).
+/// consecutive groups of S / groups images, then weight [C] and bias [C], then with `act` a
+/// leaky ReLU of that slope (>= 0; 0 is relu). Returns y and the statistics used, mean and
+/// biased variance, each [groups, C] (no gradient).
 pub fn batch_norm_train(
     x: &Tensor,
     weight: &Tensor,
     bias: &Tensor,
     groups: usize,
     eps: f64,
+    act: Option<f64>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let (s, c, h, w) = x.dims4()?;
     if groups == 0 || s % groups != 0 {
         bail!("batch_norm_train: {s} images do not split into {groups} groups");
     }
-    let (y, stats) = normalise(x, weight, bias, Dims { g: groups, o: s / groups, c, i: h * w }, eps)?;
+    let (y, stats) = normalise(x, weight, bias, Dims { g: groups, o: s / groups, c, i: h * w }, eps, act)?;
     Ok((y, stats.get(0)?, stats.get(1)?))
+}
+
+/// x [N, C] with row n divided by d[n] (KPConv's normalisation by its neighbour counts): the
+/// bits of candle's broadcast_div, whose backward would also work out the gradient of the
+/// constant divisors, three more [N, C] passes. The backward is the same division.
+struct DivRows(Arc<Vec<f32>>);
+
+impl Kernel1 for DivRows {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let n = self.0.len();
+        if shape.dims().len() != 2 || shape.dims()[0] != n || n == 0 {
+            bail!("div_rows: tensor {:?} for {n} divisors", shape.dims());
+        }
+        let c = x.len() / n;
+        let rows = (TASK_ELEMS / c.max(1)).max(1);
+        let out = par_zeroed(x.len(), rows * c, |t, o| {
+            let xs = &x[t * rows * c..][..o.len()];
+            for ((or, xr), &d) in o.chunks_exact_mut(c).zip(xs.chunks_exact(c)).zip(&self.0[t * rows..]) {
+                let d = T::from_f64(d as f64);
+                for (o, &v) in or.iter_mut().zip(xr) {
+                    *o = v / d;
+                }
+            }
+        });
+        Ok((out, shape.clone()))
+    }
+}
+
+impl candle_core::CustomOp1 for DivRows {
+    fn name(&self) -> &'static str {
+        "div_rows"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&DivRows(self.0.clone()))?))
+    }
+}
+
+/// x [N, C] with row n divided by d[n].
+pub fn div_rows(x: &Tensor, d: Vec<f32>) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(DivRows(Arc::new(d)))
 }
 
 #[cfg(test)]
@@ -399,7 +461,7 @@ mod tests {
             let x = uniform(&shape, -1.0, 2.0, 70 + i as u64);
             let w = uniform(&[shape[1]], 0.5, 1.5, 80 + i as u64);
             let b = uniform(&[shape[1]], -0.5, 0.5, 90 + i as u64);
-            check(&[x, w, b], |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5)?.0), 25, 1e-6);
+            check(&[x, w, b], |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5, None)?.0), 25, 1e-6);
         }
     }
 
@@ -407,7 +469,7 @@ mod tests {
     fn instance_norm_gradients_match_finite_differences() {
         for (i, shape) in [[7, 5], [40, 3], [3, 1]].iter().enumerate() {
             let x = uniform(shape, -1.0, 2.0, 100 + i as u64);
-            check(&[x], |t| instance_norm_rows(&t[0], 1e-5), 25, 1e-6);
+            check(&[x], |t| instance_norm_rows(&t[0], 1e-5, None), 25, 1e-6);
         }
     }
 
@@ -421,9 +483,9 @@ mod tests {
         let b = uniform(&[8], -0.5, 0.5, 112);
         for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
             let inputs: Vec<Tensor> = [&x, &w, &b].iter().map(|t| t.to_dtype(dtype).unwrap()).collect();
-            let (_, mean, var) = batch_norm_train(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5).unwrap();
+            let (_, mean, var) = batch_norm_train(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5, None).unwrap();
             let [_, mean_c, var_c] = bn_composed(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5).unwrap();
-            let ours = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5)?.0));
+            let ours = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5, None)?.0));
             let comp = vjp(&inputs, |t| Ok(bn_composed(&t[0], &t[1], &t[2], groups, 1e-5)?[0].clone()));
             let e = rel(&[&ours[..], &[mean, var]].concat(), &[&comp[..], &[mean_c, var_c]].concat());
             eprintln!(
@@ -440,7 +502,7 @@ mod tests {
         for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
             let x = x.to_dtype(dtype).unwrap();
             let e = rel(
-                &vjp(std::slice::from_ref(&x), |t| instance_norm_rows(&t[0], 1e-5)),
+                &vjp(std::slice::from_ref(&x), |t| instance_norm_rows(&t[0], 1e-5, None)),
                 &vjp(&[x], |t| in_composed(&t[0], 1e-5)),
             );
             eprintln!("instance norm {dtype:?}: rel err y {:.1e} dx {:.1e}", e[0], e[1]);
@@ -459,6 +521,7 @@ mod tests {
             &Tensor::zeros(2, DType::F32, x.device()).unwrap(),
             1,
             1e-5,
+            None,
         )
         .unwrap();
         let xv: Vec<Vec<f32>> = x.to_vec2().unwrap();
@@ -471,12 +534,61 @@ mod tests {
         }
     }
 
+    /// The activation inside the norm gives the bits of the norm followed by the activation,
+    /// forward and every gradient (its mask comes from the output).
+    #[test]
+    fn norm_with_activation_equals_the_two_ops_bit_for_bit() {
+        use crate::model::ops::act::leaky_relu;
+        let bits = |ts: &[Tensor]| -> Vec<Vec<u32>> {
+            ts.iter()
+                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+                .collect()
+        };
+        let x = uniform(&[4, 6, 20, 30], -1.0, 3.0, 150).to_dtype(DType::F32).unwrap();
+        let w = uniform(&[6], 0.5, 1.5, 151).to_dtype(DType::F32).unwrap();
+        let b = uniform(&[6], -0.5, 0.5, 152).to_dtype(DType::F32).unwrap();
+        let rows = uniform(&[3000, 8], -1.0, 3.0, 153).to_dtype(DType::F32).unwrap();
+        for slope in [0.0, 0.1] {
+            let inputs = [x.clone(), w.clone(), b.clone()];
+            let fused = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], 2, 1e-5, Some(slope))?.0));
+            let apart = vjp(&inputs, |t| leaky_relu(&batch_norm_train(&t[0], &t[1], &t[2], 2, 1e-5, None)?.0, slope));
+            assert_eq!(bits(&fused), bits(&apart), "batch norm, slope {slope}");
+            let negative = fused[0].le(0f32).unwrap().to_dtype(DType::F32).unwrap().sum_all().unwrap();
+            assert!(negative.to_scalar::<f32>().unwrap() > 100.0, "too few masked values to test the mask");
+            let rows = std::slice::from_ref(&rows);
+            let fused = vjp(rows, |t| instance_norm_rows(&t[0], 1e-5, Some(slope)));
+            let apart = vjp(rows, |t| leaky_relu(&instance_norm_rows(&t[0], 1e-5, None)?, slope));
+            assert_eq!(bits(&fused), bits(&apart), "instance norm, slope {slope}");
+        }
+        check(&[uniform(&[40, 3], -1.0, 2.0, 154)], |t| instance_norm_rows(&t[0], 1e-5, Some(0.1)), 25, 1e-6);
+        assert!(instance_norm_rows(&rows, 1e-5, Some(-0.1)).is_err());
+    }
+
+    /// The bits of broadcast_div, value and gradient, across parallel tasks; and its shapes.
+    #[test]
+    fn div_rows_equals_broadcast_div_bit_for_bit() {
+        let bits = |ts: &[Tensor]| -> Vec<Vec<u32>> {
+            ts.iter()
+                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+                .collect()
+        };
+        let (n, c) = (3 * TASK_ELEMS / 32 + 5, 32);
+        let x = uniform(&[n, c], -1.0, 1.0, 160).to_dtype(DType::F32).unwrap();
+        let d: Vec<f32> = (0..n).map(|i| (i % 7 + 1) as f32).collect();
+        let dt = Tensor::from_vec(d.clone(), (n, 1), x.device()).unwrap();
+        let ours = vjp(std::slice::from_ref(&x), |t| div_rows(&t[0], d.clone()));
+        let candle = vjp(std::slice::from_ref(&x), |t| t[0].broadcast_div(&dt));
+        assert_eq!(bits(&ours), bits(&candle));
+        check(&[uniform(&[6, 3], -1.0, 1.0, 161)], |t| div_rows(&t[0], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), 18, 1e-6);
+        assert!(div_rows(&x, vec![1.0; n - 1]).is_err());
+    }
+
     #[test]
     fn batch_norm_rejects_groups_that_do_not_divide_the_batch() {
         let x = uniform(&[3, 2, 2, 2], -1.0, 1.0, 140);
         let (w, b) = (uniform(&[2], 0.5, 1.5, 141), uniform(&[2], -0.5, 0.5, 142));
-        assert!(batch_norm_train(&x, &w, &b, 2, 1e-5).is_err());
-        assert!(batch_norm_train(&x, &w, &b, 0, 1e-5).is_err());
-        assert!(batch_norm_train(&x, &uniform(&[3], 0.5, 1.5, 143), &b, 1, 1e-5).is_err());
+        assert!(batch_norm_train(&x, &w, &b, 2, 1e-5, None).is_err());
+        assert!(batch_norm_train(&x, &w, &b, 0, 1e-5, None).is_err());
+        assert!(batch_norm_train(&x, &uniform(&[3], 0.5, 1.5, 143), &b, 1, 1e-5, None).is_err());
     }
 }
