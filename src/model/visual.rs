@@ -80,13 +80,8 @@ impl Conv2d {
                     Some(b) => ((b * &scale)? + shift)?,
                     None => shift,
                 };
-                let y = super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift.reshape((
-                    1,
-                    (),
-                    1,
-                    1,
-                ))?)?;
-                with_act(y, act)
+                let shift = shift.reshape((1, (), 1, 1))?;
+                with_act(super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift)?, act)
             }
             BnMode::Batch => bn.forward(&self.forward(x)?, act, ctx),
         }

@@ -46,6 +46,14 @@ pub(super) fn leaky_grad(g: &Tensor, y: &Tensor, s: f64) -> Result<Tensor> {
     g.contiguous()?.apply_op2_no_bwd(y, &LeakyGrad(s))
 }
 
+/// Refuses a slope for which [`leaky_grad`]'s mask from the output would be wrong.
+pub(super) fn check_output_mask_slope(op: &str, s: f64) -> Result<()> {
+    if !(s >= 0.0) {
+        bail!("{op}: activation slope {s} must be >= 0 (the backward reads the mask from the output)");
+    }
+    Ok(())
+}
+
 impl Kernel1 for Leaky {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         Ok((masked(x, x, T::from_f64(self.0)), shape.clone()))
@@ -173,9 +181,7 @@ impl CustomOp2 for AddLeaky {
 /// leaky_relu(a + b, slope) (slope >= 0; 0 is relu), bit for bit as the two ops, with one
 /// intermediate fewer in the graph.
 pub fn add_leaky(a: &Tensor, b: &Tensor, slope: f64) -> Result<Tensor> {
-    if !(slope >= 0.0) {
-        bail!("add_leaky: slope {slope} must be >= 0 (the backward reads the mask from the output)");
-    }
+    check_output_mask_slope("add_leaky", slope)?;
     a.contiguous()?.apply_op2(&b.contiguous()?, AddLeaky(slope))
 }
 
@@ -192,7 +198,7 @@ pub fn prelu(x: &Tensor, slope: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::ops::gradcheck::{check, uniform};
+    use crate::model::ops::gradcheck::{bits, check, uniform};
     use candle_core::{Device, Var};
 
     #[test]
@@ -241,10 +247,7 @@ mod tests {
                 let (va, vb) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
                 let y = f(va.as_tensor(), vb.as_tensor());
                 let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
-                [y, g.get(&va).unwrap().clone(), g.get(&vb).unwrap().clone()]
-                    .iter()
-                    .map(|t| t.to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
-                    .collect()
+                bits(&[y, g.get(&va).unwrap().clone(), g.get(&vb).unwrap().clone()])
             };
             let fused = run(&|a, b| add_leaky(a, b, slope).unwrap());
             let apart = run(&|a, b| leaky_relu(&(a + b).unwrap(), slope).unwrap());

@@ -14,6 +14,13 @@ pub fn uniform(shape: &[usize], lo: f64, hi: f64, seed: u64) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
+/// The bit patterns of f32 tensors, for tests that a fused op equals the ops it replaces.
+pub fn bits(ts: &[Tensor]) -> Vec<Vec<u32>> {
+    ts.iter()
+        .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
+        .collect()
+}
+
 /// Checks d/d(inputs) of sum(f(inputs) * C); panics with the worst element when the relative
 /// error (against max(|numeric|, |analytic|, 1e-3 scale)) exceeds `tol`.
 pub fn check(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> candle_core::Result<Tensor>, samples: usize, tol: f64) {

@@ -6,8 +6,11 @@
 //! Both views of the data are [G, O, C, I]: statistics per (group g, channel c) over O x I
 //! values. BatchNorm [S, C, H, W] is G groups of O = S / G images with I = H W; the instance
 //! norm's [N, C] rows are G = 1, O = N, I = 1.
+//!
+//! Also here, as the other per-row scaling: KPConv's division of its rows by the neighbour
+//! counts ([`div_rows`]).
 
-use super::act::{leak, leaky_grad};
+use super::act::{check_output_mask_slope, leak, leaky_grad};
 use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -345,8 +348,8 @@ impl CustomOp3 for Normalise {
 
 /// Statistics, then the normalisation op holding them.
 fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64, act: Option<f64>) -> Result<(Tensor, Tensor)> {
-    if act.is_some_and(|s| !(s >= 0.0)) {
-        bail!("channel norm: activation slope {act:?} must be >= 0 (the backward reads the mask from the output)");
+    if let Some(s) = act {
+        check_output_mask_slope("channel norm", s)?;
     }
     let x = x.contiguous()?;
     let stats = x.apply_op1_no_bwd(&Moments(d))?;
@@ -430,7 +433,7 @@ pub fn div_rows(x: &Tensor, d: Vec<f32>) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::model::ops::conv::tests::{rel, vjp};
-    use crate::model::ops::gradcheck::{check, uniform};
+    use crate::model::ops::gradcheck::{bits, check, uniform};
     use candle_core::D;
 
     /// The composed candle formula the fused op replaces (model/visual.rs before it).
@@ -539,15 +542,11 @@ mod tests {
     #[test]
     fn norm_with_activation_equals_the_two_ops_bit_for_bit() {
         use crate::model::ops::act::leaky_relu;
-        let bits = |ts: &[Tensor]| -> Vec<Vec<u32>> {
-            ts.iter()
-                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
-                .collect()
-        };
-        let x = uniform(&[4, 6, 20, 30], -1.0, 3.0, 150).to_dtype(DType::F32).unwrap();
+        // 8 slabs of 6 x 1600 in tasks of 3 (the last of 2); 10000 rows in tasks of 4096.
+        let x = uniform(&[8, 6, 40, 40], -1.0, 3.0, 150).to_dtype(DType::F32).unwrap();
         let w = uniform(&[6], 0.5, 1.5, 151).to_dtype(DType::F32).unwrap();
         let b = uniform(&[6], -0.5, 0.5, 152).to_dtype(DType::F32).unwrap();
-        let rows = uniform(&[3000, 8], -1.0, 3.0, 153).to_dtype(DType::F32).unwrap();
+        let rows = uniform(&[10000, 8], -1.0, 3.0, 153).to_dtype(DType::F32).unwrap();
         for slope in [0.0, 0.1] {
             let inputs = [x.clone(), w.clone(), b.clone()];
             let fused = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], 2, 1e-5, Some(slope))?.0));
@@ -567,11 +566,6 @@ mod tests {
     /// The bits of broadcast_div, value and gradient, across parallel tasks; and its shapes.
     #[test]
     fn div_rows_equals_broadcast_div_bit_for_bit() {
-        let bits = |ts: &[Tensor]| -> Vec<Vec<u32>> {
-            ts.iter()
-                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect())
-                .collect()
-        };
         let (n, c) = (3 * TASK_ELEMS / 32 + 5, 32);
         let x = uniform(&[n, c], -1.0, 1.0, 160).to_dtype(DType::F32).unwrap();
         let d: Vec<f32> = (0..n).map(|i| (i % 7 + 1) as f32).collect();
