@@ -4,7 +4,7 @@
 use super::batch::{Level, Table};
 use super::kpconv::Unary;
 use super::ops::gather::{gather_max, gather_rows};
-use super::ops::layout::swap_last;
+use super::ops::layout::{cat1, swap_last};
 use super::visual::{BatchNorm, Conv2d, ConvInit};
 use super::Ctx;
 use candle_core::{Result, Tensor};
@@ -44,7 +44,7 @@ impl G2v {
         let (s, _, h, w) = feat_i.dims4()?;
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
-        let cat = Tensor::cat(&[feat_i, &rows_image(&mapped, s, h, w)?], 1)?;
+        let cat = cat1(feat_i, &rows_image(&mapped, s, h, w)?)?;
         let fused = self.conv.forward_bn(&cat, &self.bn, Some(0.0), ctx)?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);
         Ok(fused)
@@ -68,7 +68,7 @@ impl V2g {
         ctx.record(&format!("{tag}.i2p.maxpool"), &pooled);
         let mapped = self.unary.forward(&pooled)?;
         ctx.record(&format!("{tag}.i2p.unary"), &mapped);
-        let fused = self.fuse.forward(&Tensor::cat(&[feat_p, &mapped], 1)?)?;
+        let fused = self.fuse.forward(&cat1(feat_p, &mapped)?)?;
         ctx.record(&format!("{tag}.i2p.fused"), &fused);
         Ok(fused)
     }

@@ -6,6 +6,7 @@ use super::batch::NetBatch;
 use super::fusion::{image_rows, G2v, V2g};
 use super::kpconv::{nearest_upsample, Linear, Resnetb, Simple, Unary};
 use super::ops::gather::gather_rows;
+use super::ops::layout::cat1;
 use super::visual::{ConvBlock, Layer, UpBlock};
 use super::{Ctx, NetConfig};
 use candle_core::{Result, Tensor};
@@ -147,7 +148,7 @@ impl PointMbf {
     pub fn forward(&self, b: &NetBatch, ctx: &Ctx) -> Result<Tensor> {
         let lv = &b.levels;
         let input = match self.cfg.rgbd_input {
-            true => Tensor::cat(&[&b.rgb, &b.depth], 1)?,
+            true => cat1(&b.rgb, &b.depth)?,
             false => b.rgb.clone(),
         };
         // Stage s0.
@@ -186,7 +187,7 @@ impl PointMbf {
             fi = Some(y);
         }
         if let (Some(g), Some(x), Some(skip)) = (&self.geometric, fp.as_ref(), skip_p1.as_ref()) {
-            let y = g.up0.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[1])?, skip], 1)?)?;
+            let y = g.up0.forward(&cat1(&nearest_upsample(x, &lv[1])?, skip)?)?;
             ctx.record("up0.pcd.dec1", &y);
             fp = Some(y);
         }
@@ -204,14 +205,14 @@ impl PointMbf {
         };
         let pix = match (self.geometric.as_ref().and_then(|g| g.up1.as_ref()), fp.as_ref(), skip_p0.as_ref()) {
             (Some(up1), Some(x), Some(skip)) => {
-                let y = up1.forward(&Tensor::cat(&[&nearest_upsample(x, &lv[0])?, skip], 1)?)?;
+                let y = up1.forward(&cat1(&nearest_upsample(x, &lv[0])?, skip)?)?;
                 ctx.record("up1.pcd.dec3", &y);
                 Some(gather_rows(&y, &lv[0].p2i)?)
             }
             _ => None,
         };
         let f = match (img, pix, &self.map) {
-            (Some(i), Some(p), Some(map)) => map.forward(&Tensor::cat(&[&i, &p], 1)?)?,
+            (Some(i), Some(p), Some(map)) => map.forward(&cat1(&i, &p)?)?,
             (Some(i), _, _) => i,
             (None, Some(p), _) => p,
             (None, None, _) => candle_core::bail!("no branch produced features"),

@@ -3,6 +3,7 @@
 
 use super::ops::act::{add_leaky, leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x;
+use super::ops::layout::cat1;
 use super::ops::norm::batch_norm_train;
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
@@ -254,7 +255,7 @@ impl UpBlock {
     /// Returns the interpolated map too (a recorded intermediate of the reference).
     pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
         let up = upsample_bilinear2x(coarse)?;
-        let y = self.conv.forward_bn(&Tensor::cat(&[&up, skip], 1)?, &self.bn, None, ctx)?;
+        let y = self.conv.forward_bn(&cat1(&up, skip)?, &self.bn, None, ctx)?;
         Ok((prelu(&y, &self.slope)?, up))
     }
 }

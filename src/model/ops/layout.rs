@@ -1,9 +1,11 @@
-//! Swapping the last two dims of a [S, A, B] tensor in parallel: the fusions' moves between
-//! NCHW maps and pixel rows. candle's strided copy does this one element at a time on one
-//! thread (about 2 % of a features run).
+//! Layout moves in parallel: swapping the last two dims of a [S, A, B] tensor (the fusions'
+//! moves between NCHW maps and pixel rows), where candle's strided copy goes one element at a
+//! time on one thread (about 2 % of a features run); and concatenation along dim 1 (every
+//! fusion and decoder step), where candle's copies run on one thread while the others wait
+//! (about 5 % of a features run).
 
-use super::{fwd1, par_zeroed, Kernel1, Real};
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// Output rows (of A values each) per parallel task: the task reads its input in runs of up
 /// to this many consecutive values of a row of B.
@@ -50,10 +52,137 @@ pub fn swap_last(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(SwapLast)
 }
 
+/// Values per parallel task of the concatenation and its split.
+const CHUNK: usize = 1 << 15;
+
+/// Fills o, the values from `start` on of a tensor whose outer index runs over rows of
+/// `row` values: position r of a row comes from `src(outer, r)`, a slice that is contiguous up
+/// to the end of the row's part that r is in. Copies run by run.
+fn copy_runs<'a, T: Real>(o: &mut [T], start: usize, row: usize, src: impl Fn(usize, usize) -> &'a [T]) {
+    let mut done = 0;
+    while done < o.len() {
+        let p = start + done;
+        let run = src(p / row, p % row);
+        let n = run.len().min(o.len() - done);
+        o[done..done + n].copy_from_slice(&run[..n]);
+        done += n;
+    }
+}
+
+/// [A, Ca, ...] and [A, Cb, ...] (the same trailing dims) -> [A, Ca + Cb, ...].
+struct Cat1;
+
+/// (A, Ca, Cb, values per channel) of a concatenation along dim 1.
+fn cat_dims(sa: &Shape, sb: &Shape) -> Result<(usize, usize, usize, usize)> {
+    let (da, db) = (sa.dims(), sb.dims());
+    if da.len() < 2 || da.len() != db.len() || da[0] != db[0] || da[2..] != db[2..] {
+        bail!("cat along dim 1: shapes {da:?} and {db:?}");
+    }
+    Ok((da[0], da[1], db[1], da[2..].iter().product()))
+}
+
+impl Kernel2 for Cat1 {
+    fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (n, ca, cb, inner) = cat_dims(sa, sb)?;
+        let (la, lb) = (ca * inner, cb * inner);
+        let out = par_zeroed(n * (la + lb), CHUNK, |t, o| {
+            copy_runs(o, t * CHUNK, la + lb, |i, r| match r < la {
+                true => &a[i * la + r..(i + 1) * la],
+                false => &b[i * lb + r - la..(i + 1) * lb],
+            })
+        });
+        let mut dims = sa.dims().to_vec();
+        dims[1] = ca + cb;
+        Ok((out, Shape::from(dims)))
+    }
+}
+
+impl CustomOp2 for Cat1 {
+    fn name(&self) -> &'static str {
+        "cat_dim1"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (ca, cb) = (a.dim(1)?, b.dim(1)?);
+        let g = g.contiguous()?;
+        Ok((
+            Some(g.apply_op1_no_bwd(&Part { from: 0, len: ca })?),
+            Some(g.apply_op1_no_bwd(&Part { from: ca, len: cb })?),
+        ))
+    }
+}
+
+/// Channels from..from + len of [A, C, ...] (contiguous): the backward of [`Cat1`].
+struct Part {
+    from: usize,
+    len: usize,
+}
+
+impl Kernel1 for Part {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let d = shape.dims();
+        if d.len() < 2 || self.from + self.len > d[1] {
+            bail!("channels {}..{} of {d:?}", self.from, self.from + self.len);
+        }
+        let inner: usize = d[2..].iter().product();
+        let (row, l, off) = (d[1] * inner, self.len * inner, self.from * inner);
+        let out = par_zeroed(d[0] * l, CHUNK, |t, o| {
+            copy_runs(o, t * CHUNK, l, |i, r| &x[i * row + off + r..i * row + off + l])
+        });
+        let mut dims = d.to_vec();
+        dims[1] = self.len;
+        Ok((out, Shape::from(dims)))
+    }
+}
+
+impl CustomOp1 for Part {
+    fn name(&self) -> &'static str {
+        "channel_part"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+/// `Tensor::cat(&[a, b], 1)` for tensors of rank >= 2, its copies and its backward's in parallel.
+pub fn cat1(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, Cat1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::ops::gradcheck::{check, uniform};
+
+    /// Against candle's cat, for rows, NCHW maps and a run that crosses task boundaries, and
+    /// the gradient of both parts; mismatched shapes are refused.
+    #[test]
+    fn cat1_equals_candles_cat() {
+        for (da, db) in [
+            (vec![5, 3], vec![5, 4]),
+            (vec![2, 3, 7, 9], vec![2, 5, 7, 9]),
+            (vec![3000, 17], vec![3000, 6]),
+            (vec![1, 1, 40000], vec![1, 2, 40000]),
+        ] {
+            let (a, b) = (uniform(&da, -1.0, 1.0, 11), uniform(&db, -1.0, 1.0, 12));
+            let want = Tensor::cat(&[&a, &b], 1).unwrap();
+            let got = cat1(&a, &b).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            assert_eq!(flat(&got), flat(&want), "{da:?} + {db:?}");
+        }
+        check(
+            &[uniform(&[2, 3, 4, 5], -1.0, 1.0, 13), uniform(&[2, 2, 4, 5], -1.0, 1.0, 14)],
+            |t| cat1(&t[0], &t[1]),
+            30,
+            1e-6,
+        );
+        let (a, b) = (uniform(&[2, 3, 4], -1.0, 1.0, 15), uniform(&[2, 3, 5], -1.0, 1.0, 16));
+        assert!(cat1(&a, &b).is_err());
+        assert!(cat1(&a, &uniform(&[3, 3, 4], -1.0, 1.0, 17)).is_err());
+    }
 
     /// Against candle's transpose, with planes whose B is no multiple of a task's rows (tasks
     /// straddle planes), and the gradient.
