@@ -1,8 +1,9 @@
 //! Custom candle ops with analytic backward passes, for what candle 0.11 lacks or gets wrong on
 //! the CPU (shared/spec/candle-notes.md): neighbour gathers and reductions, bilinear
-//! up-sampling, im2col convolution, and a parallel transpose. Every kernel is generic over f32
-//! and f64, so that each op's gradient test runs in f64 against central differences
-//! (`gradcheck`).
+//! up-sampling, im2col and Winograd convolution, norms and activations (fused where one op
+//! can replace two with the same bits), and parallel transposes and concatenations. Every
+//! kernel is generic over f32 and f64, so that each op's gradient test runs in f64 against
+//! central differences (`gradcheck`).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Shape, WithDType};
