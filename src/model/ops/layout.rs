@@ -124,7 +124,7 @@ impl Kernel1 for Part {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let d = shape.dims();
         if d.len() < 2 || self.from + self.len > d[1] {
-            bail!("channels {}..{} of {d:?}", self.from, self.from + self.len);
+            bail!("channel_part: channels {}..{} of {d:?}", self.from, self.from + self.len);
         }
         let inner: usize = d[2..].iter().product();
         let (row, l, off) = (d[1] * inner, self.len * inner, self.from * inner);
