@@ -4,7 +4,7 @@
 //! (shared/spec/candle-notes.md 3a). The stride-1, pad-1 3x3 layers, most of the network's
 //! arithmetic, take Winograd's algorithm instead ([`winograd`]).
 
-use super::{fwd2, par_zeroed_with, Kernel2, Real};
+use super::{fwd2, par_zeroed_with, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -153,20 +153,6 @@ fn col2im<T: Real>(g: &Geom, cols: &[T], (r0, r1): (usize, usize), dx: &mut [T])
     }
 }
 
-/// A read-only strided matrix: element (r, c) at data[r rs + c cs].
-#[derive(Clone, Copy)]
-struct Mat<'a, T> {
-    data: &'a [T],
-    rs: usize,
-    cs: usize,
-}
-
-impl<T> Mat<'_, T> {
-    fn fits(&self, rows: usize, cols: usize) -> bool {
-        rows > 0 && cols > 0 && (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
-    }
-}
-
 /// dst[m, n] (row stride `rs`, unit column stride) = a[m, k] b[k, n], plus dst when `acc`.
 fn gemm_into<T: Real>(
     dst: &mut [T],
@@ -180,31 +166,9 @@ fn gemm_into<T: Real>(
     let (m, n, k) = mnk;
     let fits = Mat { data: &*dst, rs, cs: 1 }.fits(m, n) && a.fits(m, k) && b.fits(k, n);
     assert!(fits, "conv2d: gemm operands out of bounds (m {m}, n {n}, k {k})");
-    // SAFETY: every element gemm touches lies inside its slice (asserted above), dst is borrowed
-    // mutably so it aliases neither operand, and T is f32 or f64, which gemm supports.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            rs as isize,
-            acc,
-            a.data.as_ptr(),
-            a.cs as isize,
-            a.rs as isize,
-            b.data.as_ptr(),
-            b.cs as isize,
-            b.rs as isize,
-            T::one(),
-            T::one(),
-            false,
-            false,
-            false,
-            par,
-        )
-    }
+    // SAFETY: dst holds every element gemm writes (asserted above) and, borrowed mutably,
+    // aliases neither operand; its values are initialised, so reading them (acc) is sound.
+    unsafe { super::gemm_to(dst.as_mut_ptr(), rs, acc, a, b, mnk, par) }
 }
 
 /// y_b [Co, P] = W [Co, K] cols_b [K, P], tile by tile.

@@ -61,6 +61,63 @@ pub(crate) fn par_zeroed_with<T: Real, S>(
     v
 }
 
+/// A read-only strided matrix: element (r, c) at data[r rs + c cs].
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<'a, T> {
+    pub data: &'a [T],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<T> Mat<'_, T> {
+    /// Whether a non-empty rows x cols matrix lies inside the slice.
+    pub fn fits(&self, rows: usize, cols: usize) -> bool {
+        rows > 0 && cols > 0 && (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// dst[m, n] (row stride `rs`, unit column stride) = a[m, k] b[k, n], plus dst when `acc`:
+/// the gemm crate's call, alpha and beta 1 (gemm takes alpha as 0 without `acc`, so dst is
+/// then only written, never read).
+///
+/// # Safety
+/// dst must hold every element of the m x n result and alias neither operand; a and b must
+/// fit their slices ([`Mat::fits`]); with `acc` every result element must be initialised.
+pub(crate) unsafe fn gemm_to<T: Real>(
+    dst: *mut T,
+    rs: usize,
+    acc: bool,
+    a: Mat<T>,
+    b: Mat<T>,
+    (m, n, k): (usize, usize, usize),
+    par: gemm::Parallelism,
+) {
+    // SAFETY: the caller's contract; T is f32 or f64, which gemm supports.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            rs as isize,
+            acc,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            T::one(),
+            T::one(),
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
 pub(crate) fn fwd1<K: Kernel1>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
     match s {
         CpuStorage::F32(_) => k.run(slice::<f32>(s, l)?, l.shape()).map(|(v, sh)| (CpuStorage::F32(v), sh)),
