@@ -4,7 +4,8 @@
 use super::batch::{Level, Table};
 use super::ops::act::add_leaky;
 use super::ops::gather::{gather_max, gather_rows, Influences, KpAggregate};
-use super::ops::norm::div_rows;
+use super::ops::linear::{linear, Weight};
+use super::ops::norm::{channel_bias, div_rows, linear_instance_norm};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -38,15 +39,15 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.matmul(&self.w.t()?)?;
+        let y = linear(x, &self.w, Weight::OutIn)?;
         match &self.b {
-            Some(b) => y.broadcast_add(b),
+            Some(b) => channel_bias(&y, b),
             None => Ok(y),
         }
     }
 }
 
-/// UnaryBlock: Linear (no bias) -> instance norm -> LeakyReLU(0.1) (optional).
+/// UnaryBlock: Linear (no bias) -> instance norm -> LeakyReLU(0.1) (optional), one op.
 pub struct Unary {
     lin: Linear,
     relu: bool,
@@ -58,7 +59,7 @@ impl Unary {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        instance_norm(&self.lin.forward(x)?, self.relu)
+        linear_instance_norm(x, &self.lin.w, IN_EPS, self.relu.then_some(LEAKY))
     }
 }
 
@@ -86,7 +87,7 @@ impl KpConv {
     pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
         let infl = Arc::new(Geometry::new(queries, supports, t, &self.kernel, self.extent));
         let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
-        let y = x.contiguous()?.apply_op1(op)?.matmul(&self.w)?;
+        let y = linear(&x.contiguous()?.apply_op1(op)?, &self.w, Weight::InOut)?;
         div_rows(&y, positive_counts(x, t)?)
     }
 }

@@ -4,7 +4,7 @@
 use super::ops::act::{add_leaky, leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x;
 use super::ops::layout::cat1;
-use super::ops::norm::batch_norm_train;
+use super::ops::norm::{batch_norm_train, channel_bias};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -63,7 +63,7 @@ impl Conv2d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = super::ops::conv::conv2d(x, &self.w, self.stride, self.pad)?;
         match &self.b {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            Some(b) => channel_bias(&y, b),
             None => Ok(y),
         }
     }
@@ -81,8 +81,7 @@ impl Conv2d {
                     Some(b) => ((b * &scale)? + shift)?,
                     None => shift,
                 };
-                let shift = shift.reshape((1, (), 1, 1))?;
-                with_act(super::ops::conv::conv2d(x, &w, self.stride, self.pad)?.broadcast_add(&shift)?, act)
+                with_act(channel_bias(&super::ops::conv::conv2d(x, &w, self.stride, self.pad)?, &shift)?, act)
             }
             BnMode::Batch => bn.forward(&self.forward(x)?, act, ctx),
         }

@@ -1,7 +1,8 @@
 //! Custom candle ops with analytic backward passes, for what candle 0.11 lacks or gets wrong on
 //! the CPU (shared/spec/candle-notes.md): neighbour gathers and reductions, bilinear
-//! up-sampling, im2col and Winograd convolution, norms and activations (fused where one op
-//! can replace two with the same bits), and parallel transposes and concatenations. Every
+//! up-sampling, im2col and Winograd convolution, dense layers (with candle matmul's bits but
+//! no serial zeroing), norms, biases and activations (fused where one op can replace two or
+//! three with the same bits), and parallel transposes and concatenations. Every
 //! kernel is generic over f32 and f64, so that each op's gradient test runs in f64 against
 //! central differences (`gradcheck`).
 
@@ -151,6 +152,7 @@ pub mod gather;
 #[cfg(test)]
 pub(crate) mod gradcheck;
 pub mod layout;
+pub mod linear;
 pub mod norm;
 
 #[cfg(test)]

@@ -11,6 +11,7 @@
 //! counts ([`div_rows`]).
 
 use super::act::{check_output_mask_slope, leak, leaky_grad};
+use super::linear::{self, Weight};
 use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -314,7 +315,26 @@ impl CustomOp3 for Normalise {
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (d, dtype) = (self.d, x.dtype());
+        let d = self.d;
+        let wv: Vec<f64> = w.to_dtype(DType::F64)?.to_vec1()?;
+        let (dx, sums) = self.input_grad(x, &wv, y, dy)?;
+        let (s0, s1) = sums.split_at(d.g * d.c);
+        let inv = self.inv_std();
+        let per_channel = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
+            let v: Vec<f64> = (0..d.c).map(|c| (0..d.g).map(|g| f(g * d.c + c)).sum()).collect();
+            Tensor::new(v, x.device())?.to_dtype(x.dtype())
+        };
+        let dw = per_channel(&|gc| inv[gc] * s1[gc])?;
+        let db = per_channel(&|gc| s0[gc])?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+impl Normalise {
+    /// dx of [`Normalise::bwd`] at input x and weight values wv (output y, output gradient
+    /// dy), with the sums [S0 per (g, c), then S1 per (g, c)] it was made from.
+    fn input_grad(&self, x: &Tensor, wv: &[f64], y: &Tensor, dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
+        let d = self.d;
         let dy = match self.act {
             Some(s) => leaky_grad(dy, y, s)?,
             None => dy.contiguous()?,
@@ -326,7 +346,6 @@ impl CustomOp3 for Normalise {
             .flatten_all()?
             .to_vec1()?;
         let (s0, s1) = sums.split_at(d.g * d.c);
-        let wv: Vec<f64> = w.to_dtype(DType::F64)?.to_vec1()?;
         let (inv, n) = (self.inv_std(), d.count());
         let k: Vec<[f64; 3]> = (0..d.g * d.c)
             .map(|gc| {
@@ -336,24 +355,81 @@ impl CustomOp3 for Normalise {
             })
             .collect();
         let dx = dy.apply_op2_no_bwd(x, &Affine { d, k })?;
-        let per_channel = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
-            let v: Vec<f64> = (0..d.c).map(|c| (0..d.g).map(|g| f(g * d.c + c)).sum()).collect();
-            Tensor::new(v, x.device())?.to_dtype(dtype)
-        };
-        let dw = per_channel(&|gc| inv[gc] * s1[gc])?;
-        let db = per_channel(&|gc| s0[gc])?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        Ok((dx, sums))
+    }
+}
+
+/// The unary block of the geometric branch as one node on (x, w, z = x w^T): the instance
+/// norm of z over its rows and the optional leaky ReLU, with the backward of both and of the
+/// product. z is an input without a graph of its own, held for the norm's backward as the
+/// separate ops held it.
+struct LinearNorm(Normalise);
+
+impl Kernel1 for LinearNorm {
+    fn run<T: Real>(&self, z: &[T], sz: &Shape) -> Result<(Vec<T>, Shape)> {
+        let c = self.0.d.c;
+        self.0.run(z, sz, &vec![T::one(); c], &vec![T::zero(); c])
+    }
+}
+
+impl CustomOp3 for LinearNorm {
+    fn name(&self) -> &'static str {
+        "linear_instance_norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _s1: &CpuStorage,
+        _l1: &Layout,
+        _s2: &CpuStorage,
+        _l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s3, l3)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        z: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dz, _) = self.0.input_grad(z, &vec![1.0; self.0.d.c], y, dy)?;
+        let (dx, dw) = linear::grads(x, w, &dz, Weight::OutIn)?;
+        Ok((Some(dx), Some(dw), None))
+    }
+}
+
+/// Linear without bias (w [O, C]), then the instance norm of [`instance_norm_rows`] and, with
+/// `act`, its leaky ReLU: bit for bit the three ops, as one node.
+pub fn linear_instance_norm(x: &Tensor, w: &Tensor, eps: f64, act: Option<f64>) -> Result<Tensor> {
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let z = linear::product(&x, &w, Weight::OutIn)?;
+    let (n, c) = z.dims2()?;
+    let (op, _) = Normalise::of(&z, Dims { g: 1, o: n, c, i: 1 }, eps, act, "linear instance norm")?;
+    x.apply_op3(&w, &z, LinearNorm(op))
+}
+
+impl Normalise {
+    /// The op for contiguous x, holding its statistics (also returned, as [2, G, C]); `what`
+    /// names the caller in the error for a slope below 0.
+    fn of(x: &Tensor, d: Dims, eps: f64, act: Option<f64>, what: &str) -> Result<(Self, Tensor)> {
+        if let Some(s) = act {
+            check_output_mask_slope(what, s)?;
+        }
+        let stats = x.apply_op1_no_bwd(&Moments(d))?;
+        let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?), act };
+        Ok((op, stats))
     }
 }
 
 /// Statistics, then the normalisation op holding them.
 fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64, act: Option<f64>) -> Result<(Tensor, Tensor)> {
-    if let Some(s) = act {
-        check_output_mask_slope("channel norm", s)?;
-    }
     let x = x.contiguous()?;
-    let stats = x.apply_op1_no_bwd(&Moments(d))?;
-    let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?), act };
+    let (op, stats) = Normalise::of(&x, d, eps, act, "channel norm")?;
     Ok((x.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?, stats))
 }
 
@@ -384,6 +460,78 @@ pub fn batch_norm_train(
     }
     let (y, stats) = normalise(x, weight, bias, Dims { g: groups, o: s / groups, c, i: h * w }, eps, act)?;
     Ok((y, stats.get(0)?, stats.get(1)?))
+}
+
+/// x + b[c] for a bias b [C] on conv outputs [S, C, H, W] or rows [N, C]: the bits of candle's
+/// broadcast_add, in parallel tasks. Its backward passes dy on and sums db over all but the
+/// channel dim in f64, in parallel (candle's broadcast backward summed over the non-last dims
+/// on one thread).
+struct ChannelBias(Dims);
+
+impl Kernel2 for ChannelBias {
+    fn run<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], _sb: &Shape) -> Result<(Vec<T>, Shape)> {
+        let d = self.0;
+        d.check(sx, "channel bias")?;
+        let (slab, per) = (d.c * d.i, d.slabs());
+        let out = par_zeroed(d.len(), slab * per, |task, ot| {
+            let xt = &x[task * slab * per..][..ot.len()];
+            for (os, xs) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)) {
+                for ((op, xp), &bc) in os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b) {
+                    for (o, &v) in op.iter_mut().zip(xp) {
+                        *o = v + bc;
+                    }
+                }
+            }
+        });
+        Ok((out, sx.clone()))
+    }
+}
+
+impl candle_core::CustomOp2 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "channel_bias"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+    fn bwd(&self, _x: &Tensor, b: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let db = dy.apply_op1_no_bwd(&ChannelSum(self.0))?.to_dtype(b.dtype())?;
+        Ok((Some(dy), Some(db)))
+    }
+}
+
+/// The sums of x over all but the channel dim, [C] (in f64, then the input's type).
+struct ChannelSum(Dims);
+
+impl Kernel1 for ChannelSum {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        self.0.check(shape, "channel sum")?;
+        let sums = channel_sums(self.0, x, x, |_| |v: T, _| [WithDType::to_f64(v), 0.0]);
+        Ok((sums.iter().map(|s| T::from_f64(s[0])).collect(), Shape::from(self.0.c)))
+    }
+}
+
+impl candle_core::CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "channel_sum"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+/// x + b per channel, x [S, C, H, W] or [N, C], b [C].
+pub fn channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let d = match x.dims() {
+        &[n, c] => Dims { g: 1, o: n, c, i: 1 },
+        &[s, c, h, w] => Dims { g: 1, o: s, c, i: h * w },
+        other => bail!("channel bias: expected [N, C] or [S, C, H, W], got {other:?}"),
+    };
+    if b.dims() != [d.c] {
+        bail!("channel bias: bias {:?} for {} channels", b.dims(), d.c);
+    }
+    x.contiguous()?.apply_op2(&b.contiguous()?, ChannelBias(d))
 }
 
 /// x [N, C] with row n divided by d[n] (KPConv's normalisation by its neighbour counts): the
@@ -561,6 +709,57 @@ mod tests {
         }
         check(&[uniform(&[40, 3], -1.0, 2.0, 154)], |t| instance_norm_rows(&t[0], 1e-5, Some(0.1)), 25, 1e-6);
         assert!(instance_norm_rows(&rows, 1e-5, Some(-0.1)).is_err());
+    }
+
+    /// The one-node unary block gives the bits of candle's matmul, then the norm, then the
+    /// activation: values and the gradients of input and weight, across parallel tasks.
+    #[test]
+    fn linear_instance_norm_equals_the_separate_ops_bit_for_bit() {
+        use crate::model::ops::act::leaky_relu;
+        let x = uniform(&[3 * TASK_ELEMS / 48 + 7, 24], -1.0, 1.0, 170).to_dtype(DType::F32).unwrap();
+        let w = uniform(&[48, 24], -0.5, 0.5, 171).to_dtype(DType::F32).unwrap();
+        let inputs = [x, w];
+        for act in [None, Some(0.1)] {
+            let fused = vjp(&inputs, |t| linear_instance_norm(&t[0], &t[1], 1e-5, act));
+            let apart = vjp(&inputs, |t| {
+                let y = instance_norm_rows(&t[0].matmul(&t[1].t()?)?, 1e-5, None)?;
+                act.map_or(Ok(y.clone()), |s| leaky_relu(&y, s))
+            });
+            assert_eq!(bits(&fused), bits(&apart), "slope {act:?}");
+        }
+        let (x, w) = (uniform(&[30, 4], -1.0, 2.0, 172), uniform(&[3, 4], -1.0, 1.0, 173));
+        check(&[x, w], |t| linear_instance_norm(&t[0], &t[1], 1e-5, Some(0.1)), 30, 1e-6);
+        assert!(linear_instance_norm(&inputs[0], &inputs[1], 1e-5, Some(-0.1)).is_err());
+    }
+
+    /// Values and the input's gradient are broadcast_add's bits, across parallel tasks, for
+    /// conv outputs and rows; the bias gradient, summed in f64, is candle's within f32
+    /// rounding; shapes that do not fit are errors.
+    #[test]
+    fn channel_bias_matches_broadcast_add() {
+        let cases = [
+            (uniform(&[8, 5, 40, 40], -1.0, 1.0, 180), vec![1, 5, 1, 1]),
+            (uniform(&[9000, 7], -1.0, 1.0, 181), vec![1, 7]),
+        ];
+        for (i, (x, view)) in cases.into_iter().enumerate() {
+            let x = x.to_dtype(DType::F32).unwrap();
+            let b = uniform(&[view.iter().product()], -1.0, 1.0, 182 + i as u64).to_dtype(DType::F32).unwrap();
+            let inputs = [x, b];
+            let ours = vjp(&inputs, |t| channel_bias(&t[0], &t[1]));
+            let candle = vjp(&inputs, |t| t[0].broadcast_add(&t[1].reshape(view.as_slice())?));
+            assert_eq!(bits(&ours[..2]), bits(&candle[..2]), "case {i}: values or input gradient");
+            let r = rel(&ours[2..], &candle[2..])[0];
+            assert!(r < 1e-5, "case {i}: bias gradient off by {r:.2e}");
+        }
+        check(
+            &[uniform(&[2, 3, 4, 5], -1.0, 1.0, 185), uniform(&[3], -1.0, 1.0, 186)],
+            |t| channel_bias(&t[0], &t[1]),
+            20,
+            1e-7,
+        );
+        let x = uniform(&[4, 3], -1.0, 1.0, 187);
+        assert!(channel_bias(&x, &uniform(&[4], -1.0, 1.0, 188)).is_err());
+        assert!(channel_bias(&uniform(&[4, 3, 2], -1.0, 1.0, 189), &uniform(&[3], -1.0, 1.0, 190)).is_err());
     }
 
     /// The bits of broadcast_div, value and gradient, across parallel tasks; and its shapes.
