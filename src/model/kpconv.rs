@@ -3,12 +3,13 @@
 
 use super::batch::{Level, Table};
 use super::ops::act::add_leaky;
-use super::ops::gather::{gather_max, gather_rows, Influences, KpAggregate};
+use super::ops::gather::{gather_max, gather_rows, positive_rows, Influences, KpAggregate};
 use super::ops::linear::{linear, Weight};
 use super::ops::norm::{channel_bias, div_rows, linear_instance_norm};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
 use std::sync::Arc;
 
 /// KPConv influence extent relative to the layer radius (KP_extent / conv_radius = 2 / 2.5).
@@ -160,10 +161,10 @@ crate::cpu::avx2_dispatch! {
 
 /// Per query: max(1, number of neighbours whose feature row sums to > 0).
 fn positive_counts(x: &Tensor, t: &Table) -> Result<Vec<f32>> {
-    let sums: Vec<f64> = x.detach().to_dtype(DType::F64)?.sum(1)?.to_vec1()?;
+    let positive = positive_rows(x)?;
     Ok(t.idx
-        .chunks(t.width.max(1))
-        .map(|row| row.iter().filter(|&&j| sums.get(j as usize).is_some_and(|&s| s > 0.0)).count().max(1) as f32)
+        .par_chunks(t.width.max(1))
+        .map(|row| row.iter().filter(|&&j| positive.get(j as usize) == Some(&true)).count().max(1) as f32)
         .collect())
 }
 

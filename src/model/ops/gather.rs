@@ -2,8 +2,8 @@
 //! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
 //! here, since candle's scatter_add backward is broken on the CPU.
 
-use super::{fwd1, par_zeroed, par_zeroed_with, Kernel1, Real};
-use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use super::{fwd1, fwd2, par_zeroed, par_zeroed_with, Kernel1, Kernel2, Real};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -107,43 +107,31 @@ pub struct GatherMax {
 }
 
 impl GatherMax {
-    /// The maxima of each output element and, with `track`, its winning neighbour (u32::MAX:
-    /// a shadow row won; empty without `track`, which forward does not need), rows in parallel.
-    fn reduce<T: Real>(&self, x: &[T], m: usize, c: usize, track: bool) -> (Vec<u32>, Vec<T>) {
-        let n = self.idx.len() / self.k.max(1);
-        let mut arg = vec![u32::MAX; if track { n * c } else { 0 }];
-        // The shadow neighbour reads this zero row.
-        let zeros = vec![T::zero(); c];
-        let each = |i: usize, b: &mut [T], mut a: Option<&mut [u32]>| {
-            for (jj, &j) in self.idx[i * self.k..(i + 1) * self.k].iter().enumerate() {
-                let (xr, w) = match j as usize {
-                    j if j < m => (&x[j * c..(j + 1) * c], j as u32),
-                    _ => (&zeros[..], u32::MAX),
-                };
-                if jj == 0 {
-                    b.copy_from_slice(xr);
-                    if let Some(a) = a.as_deref_mut() {
-                        a.fill(w);
-                    }
-                    continue;
+    /// The maxima of x's channels over query i's neighbours into b and, with `a`, the winning
+    /// neighbour of each (u32::MAX: a shadow row won). `zeros` is the shadow neighbour's row.
+    fn query_max<T: Real>(
+        &self,
+        x: &[T],
+        (m, c): (usize, usize),
+        i: usize,
+        zeros: &[T],
+        b: &mut [T],
+        mut a: Option<&mut [u32]>,
+    ) {
+        for (jj, &j) in self.idx[i * self.k..(i + 1) * self.k].iter().enumerate() {
+            let (xr, w) = match j as usize {
+                j if j < m => (&x[j * c..(j + 1) * c], j as u32),
+                _ => (zeros, u32::MAX),
+            };
+            if jj == 0 {
+                b.copy_from_slice(xr);
+                if let Some(a) = a.as_deref_mut() {
+                    a.fill(w);
                 }
-                max_step::run(b, a.as_deref_mut(), xr, w);
+                continue;
             }
-        };
-        if !track {
-            let best = par_zeroed(n * c, GATHER_ROWS * c, |t, b| {
-                for (r, b) in b.chunks_exact_mut(c.max(1)).enumerate() {
-                    each(t * GATHER_ROWS + r, b, None);
-                }
-            });
-            return (arg, best);
+            max_step::run(b, a.as_deref_mut(), xr, w);
         }
-        let mut best = vec![T::zero(); n * c];
-        best.par_chunks_mut(c.max(1))
-            .enumerate()
-            .zip(arg.par_chunks_mut(c.max(1)))
-            .for_each(|((i, b), a)| each(i, b, Some(a)));
-        (arg, best)
     }
 }
 
@@ -224,40 +212,64 @@ impl Kernel1 for GatherMax {
         if self.k == 0 || self.idx.len() % self.k != 0 {
             bail!("gather_max: {} indices are not a multiple of K = {}", self.idx.len(), self.k);
         }
-        let (_, out) = self.reduce(x, m, c, false);
-        Ok((out, Shape::from((self.idx.len() / self.k, c))))
+        let n = self.idx.len() / self.k;
+        let zeros = vec![T::zero(); c];
+        let out = par_zeroed(n * c, GATHER_ROWS * c, |t, b| {
+            for (r, b) in b.chunks_exact_mut(c.max(1)).enumerate() {
+                self.query_max(x, (m, c), t * GATHER_ROWS + r, &zeros, b, None);
+            }
+        });
+        Ok((out, Shape::from((n, c))))
     }
 }
 
-/// Backward of [`GatherMax`]: dx[argmax] += g, evaluated at the forward's input.
-struct GatherMaxBwd {
-    op: GatherMax,
-    x: Tensor,
-}
+/// Row ranges of dx that [`GatherMaxBwd`] scatters into in parallel.
+const BWD_ROW_PARTS: usize = 4;
 
-impl Kernel1 for GatherMaxBwd {
-    fn run<T: Real>(&self, g: &[T], _shape: &Shape) -> Result<(Vec<T>, Shape)> {
-        let (m, c) = rows_cols(self.x.shape(), "gather_max backward")?;
-        let x: Vec<T> = self.x.flatten_all()?.to_vec1()?;
-        let (arg, _) = self.op.reduce(&x, m, c, true);
-        let mut dx = vec![T::zero(); m * c];
-        for (ra, rg) in arg.chunks_exact(c.max(1)).zip(g.chunks_exact(c.max(1))) {
-            for (ch, (&j, &gv)) in ra.iter().zip(rg).enumerate() {
-                if j != u32::MAX {
-                    dx[j as usize * c + ch] += gv;
+/// Backward of [`GatherMax`] on (g, x): dx[argmax] += g, the argmax found again from the
+/// forward's input x (read in place, queries in parallel). Each of a fixed number of row
+/// ranges of dx then takes the terms that land in it, in query order, so that every element
+/// sums its terms in the order of one serial scatter. (Bands of channels instead, each over
+/// all queries, multiplied the random reads of x: slower once x outgrows the cache.)
+struct GatherMaxBwd(GatherMax);
+
+impl Kernel2 for GatherMaxBwd {
+    fn run<T: Real>(&self, g: &[T], sg: &Shape, x: &[T], sx: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (m, c) = rows_cols(sx, "gather_max backward")?;
+        let (n, cg) = rows_cols(sg, "gather_max backward")?;
+        if cg != c || n * self.0.k != self.0.idx.len() {
+            bail!("gather_max backward: gradient {:?} for input {:?} and K = {}", sg.dims(), sx.dims(), self.0.k);
+        }
+        let zeros = vec![T::zero(); c];
+        let mut arg = vec![u32::MAX; n * c];
+        arg.par_chunks_mut(c.max(1))
+            .enumerate()
+            .for_each_init(|| vec![T::zero(); c], |best, (i, a)| self.0.query_max(x, (m, c), i, &zeros, best, Some(a)));
+        let per = m.div_ceil(BWD_ROW_PARTS).max(1);
+        let dx = par_zeroed(m * c, per * c.max(1), |p, d| {
+            let first = p * per;
+            let rows = d.len() / c.max(1);
+            for (ra, rg) in arg.chunks_exact(c.max(1)).zip(g.chunks_exact(c.max(1))) {
+                for (ch, (&j, &gv)) in ra.iter().zip(rg).enumerate() {
+                    // Rows before the range wrap to large offsets; the shadow (u32::MAX) is past
+                    // every range.
+                    let r = (j as usize).wrapping_sub(first);
+                    if r < rows {
+                        d[r * c + ch] += gv;
+                    }
                 }
             }
-        }
+        });
         Ok((dx, Shape::from((m, c))))
     }
 }
 
-impl CustomOp1 for GatherMaxBwd {
+impl CustomOp2 for GatherMaxBwd {
     fn name(&self) -> &'static str {
         "gather_max_bwd"
     }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        fwd1(self, s, l)
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
     }
 }
 
@@ -269,14 +281,46 @@ impl CustomOp1 for GatherMax {
         fwd1(self, s, l)
     }
     fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let op = GatherMaxBwd { op: self.clone(), x: arg.detach() };
-        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&op)?))
+        Ok(Some(g.contiguous()?.apply_op2_no_bwd(&arg.contiguous()?, &GatherMaxBwd(self.clone()))?))
     }
 }
 
 /// Max over K neighbours per row (see [`GatherMax`]); `idx` is [N * K].
 pub fn gather_max(x: &Tensor, idx: &Arc<Vec<u32>>, k: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1(GatherMax { idx: idx.clone(), k })
+}
+
+/// 1 for each row of x [M, C] whose values sum to more than 0 (in f64, in row order), else 0:
+/// the reference's test of a non-empty KPConv neighbour, rows in parallel (candle's f64 cast
+/// and row sum were two serial passes and a copy of x).
+struct PositiveRows;
+
+impl Kernel1 for PositiveRows {
+    fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (m, c) = rows_cols(shape, "positive_rows")?;
+        let out = par_zeroed(m, GATHER_ROWS, |t, o| {
+            for (o, row) in o.iter_mut().zip(x[t * GATHER_ROWS * c..].chunks_exact(c.max(1))) {
+                let sum: f64 = row.iter().map(|&v| WithDType::to_f64(v)).sum();
+                *o = if sum > 0.0 { T::one() } else { T::zero() };
+            }
+        });
+        Ok((out, Shape::from(m)))
+    }
+}
+
+impl CustomOp1 for PositiveRows {
+    fn name(&self) -> &'static str {
+        "positive_rows"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd1(self, s, l)
+    }
+}
+
+/// Whether each row of x [M, C] sums to more than 0 (no gradient).
+pub fn positive_rows(x: &Tensor) -> Result<Vec<bool>> {
+    let flags = x.detach().contiguous()?.apply_op1_no_bwd(&PositiveRows)?;
+    Ok(flags.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?.into_iter().map(|v| v > 0.0).collect())
 }
 
 /// KPConv's neighbour aggregation: out[n, m C + c] = sum_j h[n, j, m] x[idx[n K + j], c] for
@@ -425,6 +469,20 @@ mod kernels {
         pub(super) fn gather_query<T: Real>(
             op: &KpAggregate, i: usize, x: &[T], rows: usize, c: usize, h: &mut [f32], o: &mut [T],
         ) {
+            if c == 1 {
+                // One channel (the first KPConv's constant input): a neighbour's M products
+                // are one vector operation, cheaper than walking its non-zero influences. The
+                // zero influences add +-0, which leaves every sum's bits as they were (finite x).
+                op.infl.row(i, h);
+                for (&j, hj) in op.idx[i * op.k..(i + 1) * op.k].iter().zip(h.chunks_exact(op.m)) {
+                    if let Some(&xv) = x.get(j as usize) {
+                        for (oc, &hv) in o.iter_mut().zip(hj) {
+                            *oc += T::from_f64(hv as f64) * xv;
+                        }
+                    }
+                }
+                return;
+            }
             op.each(i, rows, h, |mi, h: T, s| {
                 for (oc, &xv) in o[mi * c..(mi + 1) * c].iter_mut().zip(&x[s * c..(s + 1) * c]) {
                     *oc += h * xv;
@@ -484,6 +542,30 @@ mod tests {
         Arc::new(v.to_vec())
     }
 
+    /// The rows' signs as candle's f64 cast and row sum give them, across parallel tasks, with
+    /// zero rows and a row whose values cancel to exactly 0.
+    #[test]
+    fn positive_rows_match_the_candle_row_sums() {
+        let (m, c) = (3 * GATHER_ROWS + 11, 5);
+        let mut v: Vec<f32> = uniform(&[m, c], -1.0, 1.0, 230)
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()
+            .into_iter()
+            .map(|x| x as f32)
+            .collect();
+        v[..c].fill(0.0);
+        v[c..2 * c].copy_from_slice(&[0.5, -0.25, -0.25, 1.0, -1.0]);
+        let x = Tensor::from_vec(v, (m, c), &candle_core::Device::Cpu).unwrap();
+        let sums: Vec<f64> = x.to_dtype(candle_core::DType::F64).unwrap().sum(1).unwrap().to_vec1().unwrap();
+        let want: Vec<bool> = sums.iter().map(|&s| s > 0.0).collect();
+        let got = positive_rows(&x).unwrap();
+        assert_eq!(got, want);
+        assert!(!got[0] && !got[1], "zero and cancelling rows are empty");
+        assert!(got.iter().filter(|&&p| p).count() > m / 4, "too few positive rows to test anything");
+    }
+
     /// The f32 step (AVX2 where the CPU has it) is the select `x > b ? x : b` bit for bit:
     /// ties keep b (also +0 against -0), NaN never wins, a tail shorter than 8 lanes.
     #[test]
@@ -538,27 +620,93 @@ mod tests {
         check(&[x], |t| gather_max(&t[0], &ids, 3), 24, 1e-6);
     }
 
+    /// The partitioned backward against one serial scatter to the first maximal neighbour, bit
+    /// for bit: rows in several ranges (the last one short), shadow neighbours that win where
+    /// all real ones are negative, and repeated neighbours.
     #[test]
-    fn kp_aggregate_is_the_weighted_neighbour_sum_and_its_gradient() {
-        let (n, k, m, c) = (3usize, 2usize, 3usize, 2usize);
-        let x = uniform(&[4, c], -1.0, 1.0, 3);
-        let ids = idx(&[0, 1, 3, 4, 2, 2]);
-        let infl: Vec<f32> = (0..n * k * m).map(|i| if i % 4 == 0 { 0.0 } else { 0.1 * i as f32 }).collect();
-        let op = KpAggregate { idx: ids.clone(), k, infl: Arc::new(infl.clone()), m };
-        let y: Vec<Vec<f64>> = x.apply_op1(op.clone()).unwrap().to_vec2().unwrap();
-        let xv: Vec<Vec<f64>> = x.to_vec2().unwrap();
+    fn gather_max_backward_matches_a_serial_scatter() {
+        let (m, c, n, k) = (GATHER_ROWS + 41, 37, 700, 6);
+        let mut rng = crate::rng::Rng::new(31);
+        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(m as u64 + 1) as u32).collect();
+        let xv: Vec<f32> = (0..m * c).map(|_| rng.range(-1.0, 0.3) as f32).collect();
+        let gv: Vec<f32> = (0..n * c).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let mut want = vec![0f32; m * c];
+        let mut shadow_won = 0;
         for i in 0..n {
-            for mi in 0..m {
-                for ch in 0..c {
-                    let want: f64 = (0..k)
-                        .filter(|&j| (ids[i * k + j] as usize) < 4)
-                        .map(|j| infl[(i * k + j) * m + mi] as f64 * xv[ids[i * k + j] as usize][ch])
-                        .sum();
-                    assert!((y[i][mi * c + ch] - want).abs() < 1e-12);
+            for ch in 0..c {
+                let val = |j: u32| if (j as usize) < m { xv[j as usize * c + ch] } else { 0.0 };
+                let row = &ids[i * k..(i + 1) * k];
+                let best = row.iter().skip(1).fold(row[0], |b, &j| if val(j) > val(b) { j } else { b });
+                match (best as usize) < m {
+                    true => want[best as usize * c + ch] += gv[i * c + ch],
+                    false => shadow_won += 1,
                 }
             }
         }
-        check(&[x], |t| t[0].apply_op1(op.clone()), 8, 1e-6);
+        assert!(shadow_won > 100, "the shadow neighbour won only {shadow_won} times");
+        let dev = &candle_core::Device::Cpu;
+        let x = Var::from_tensor(&Tensor::from_vec(xv, (m, c), dev).unwrap()).unwrap();
+        let g = Tensor::from_vec(gv, (n, c), dev).unwrap();
+        let y = gather_max(x.as_tensor(), &idx(&ids), k).unwrap();
+        let grads = (y * g).unwrap().sum_all().unwrap().backward().unwrap();
+        let got: Vec<f32> = grads.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(
+            got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn kp_aggregate_is_the_weighted_neighbour_sum_and_its_gradient() {
+        // c = 1 takes the dense path over the kernel points.
+        for c in [1usize, 2] {
+            let (n, k, m) = (3usize, 2usize, 3usize);
+            let x = uniform(&[4, c], -1.0, 1.0, 3);
+            let ids = idx(&[0, 1, 3, 4, 2, 2]);
+            let infl: Vec<f32> = (0..n * k * m).map(|i| if i % 4 == 0 { 0.0 } else { 0.1 * i as f32 }).collect();
+            let op = KpAggregate { idx: ids.clone(), k, infl: Arc::new(infl.clone()), m };
+            let y: Vec<Vec<f64>> = x.apply_op1(op.clone()).unwrap().to_vec2().unwrap();
+            let xv: Vec<Vec<f64>> = x.to_vec2().unwrap();
+            for i in 0..n {
+                for mi in 0..m {
+                    for ch in 0..c {
+                        let want: f64 = (0..k)
+                            .filter(|&j| (ids[i * k + j] as usize) < 4)
+                            .map(|j| infl[(i * k + j) * m + mi] as f64 * xv[ids[i * k + j] as usize][ch])
+                            .sum();
+                        assert!((y[i][mi * c + ch] - want).abs() < 1e-12, "c {c}");
+                    }
+                }
+            }
+            check(&[x], |t| t[0].apply_op1(op.clone()), 8, 1e-6);
+        }
+    }
+
+    /// In f32 the dense one-channel path gives the bits of the sparse sum, which skips the
+    /// zero influences: many queries, neighbours and zeros, a shadow neighbour among them.
+    #[test]
+    fn kp_aggregate_of_one_channel_has_the_bits_of_the_sparse_sum() {
+        let (n, k, m, rows) = (300usize, 9usize, 15usize, 50usize);
+        let mut rng = crate::rng::Rng::new(12);
+        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
+        let infl: Vec<f32> =
+            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let xv: Vec<f32> = (0..rows).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl.clone()), m };
+        let x = Tensor::from_vec(xv.clone(), (rows, 1), &candle_core::Device::Cpu).unwrap();
+        let y: Vec<f32> = x.apply_op1(op).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        for i in 0..n {
+            for mi in 0..m {
+                let mut want = 0f32;
+                for j in 0..k {
+                    let (s, h) = (ids[i * k + j] as usize, infl[(i * k + j) * m + mi]);
+                    if s < rows && h != 0.0 {
+                        want += h * xv[s];
+                    }
+                }
+                assert_eq!(y[i * m + mi].to_bits(), want.to_bits(), "query {i} kernel point {mi}");
+            }
+        }
     }
 
     /// Enough queries that every backward range holds many and the final sum spans several
