@@ -101,6 +101,8 @@ pub fn bench_features(runs: usize) -> Result<String> {
                 net.features(&frames[0], &frames[1]).map(|_| s.elapsed().as_secs_f64())
             })
             .collect::<Result<_>>()?;
+        // In order too: on a shared VM the runs can drift (allocator and page warm-up, noise).
+        let order: Vec<String> = t.iter().map(|s| format!("{:.0}", s * 1e3)).collect();
         t.sort_by(f64::total_cmp);
         let med = t[t.len() / 2];
         write!(out, "  {variant:<10} {:8.1} ms", med * 1e3).unwrap();
@@ -108,7 +110,7 @@ pub fn bench_features(runs: usize) -> Result<String> {
             let flops = 2.0 * conv_flops(128, false);
             write!(out, "   ({:.1} GFLOP of convolutions: {:.1} GFLOP/s)", flops / 1e9, flops / med / 1e9).unwrap();
         }
-        out.push('\n');
+        writeln!(out, "   runs (ms, in order): {}", order.join(" ")).unwrap();
     }
     // Where the full model's time goes: from one named intermediate to the next.
     let net = PointMbf::new(&NetConfig::default(), &Params::seeded(1).frozen_builder(DType::F32))

@@ -72,9 +72,12 @@ pub struct KpConv {
     extent: f32,
 }
 
+/// Kernel points of every KPConv (the reference's num_kernel_points).
+const M: usize = 15;
+
 impl KpConv {
     pub fn new(cin: usize, cout: usize, radius: f64, vb: &VarBuilder) -> Result<Self> {
-        let m = 15;
+        let m = M;
         // torch's kaiming_uniform(a = sqrt 5) on a [M, Cin, Cout] tensor: fan_in = Cin * Cout.
         let bound = ((cin * cout) as f64).powf(-0.5);
         let w = vb.get_with_hints((m, cin, cout), "weights", Init::Uniform { lo: -bound, up: bound })?;
@@ -154,7 +157,12 @@ crate::cpu::avx2_dispatch! {
                 let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
                 lanes[l] = (1.0 - dist / g.extent).max(0.0);
             }
-            hj.copy_from_slice(&lanes[..m]);
+            // A fixed-size copy for M points compiles to a few vector moves; a
+            // slice copy of unknown length was a libc memcpy call per neighbour.
+            match <&mut [f32; M]>::try_from(&mut *hj) {
+                Ok(dst) => *dst = std::array::from_fn(|l| lanes[l]),
+                Err(_) => hj.copy_from_slice(&lanes[..m]),
+            }
         }
     }
 }

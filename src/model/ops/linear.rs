@@ -28,7 +28,10 @@ fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize,
     }
     assert!(a.fits(m, k) && b.fits(k, n), "linear: gemm operands out of bounds (m {m}, n {n}, k {k})");
     dst.reserve_exact(m * n);
-    let threads = candle_core::utils::get_num_threads();
+    // candle's count (RAYON_NUM_THREADS, else the CPUs), read once: finding the CPUs reads
+    // /proc and /sys on every call.
+    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let threads = *THREADS.get_or_init(candle_core::utils::get_num_threads);
     let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: a and b fit their slices (asserted above); dst has room for the m x n result
     // (row stride n) and aliases neither operand. Without `acc` gemm writes every element

@@ -11,7 +11,7 @@
 //! chunks of tile rows so that a chunk stays in cache between its transforms and gemms.
 
 use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
-use crate::model::ops::par_zeroed_with;
+use crate::model::ops::{par_zeroed, par_zeroed_with};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -117,53 +117,70 @@ struct Chunk {
 const KBLOCK: usize = 512;
 
 /// U[ξ][co][ci] = (G g G^T)[ξ] of every 3x3 kernel g = w[co][ci], on streams of kernels:
-/// the 9 taps of a block as planes, their rows through G, then the columns.
+/// the 9 taps of a block as planes, their rows through G, then the columns. Blocks run in
+/// parallel (the transform of the largest layer took ~5 ms on the calling thread while the
+/// workers waited); each element's arithmetic is the same as in one serial pass.
 fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
     let n = co * ci;
-    let mut u = vec![T::zero(); 36 * n];
-    let (mut g, mut h) = (vec![T::zero(); 9 * KBLOCK], vec![T::zero(); 18 * KBLOCK]);
-    for k0 in (0..n).step_by(KBLOCK) {
-        let kb = KBLOCK.min(n - k0);
-        for (k, wk) in w[9 * k0..9 * (k0 + kb)].chunks_exact(9).enumerate() {
-            for (tap, &v) in wk.iter().enumerate() {
-                g[tap * KBLOCK + k] = v;
-            }
+    let blocks: Vec<Vec<T>> = (0..n.div_ceil(KBLOCK))
+        .into_par_iter()
+        .map_init(
+            || (vec![T::zero(); 9 * KBLOCK], vec![T::zero(); 18 * KBLOCK]),
+            |(g, h), blk| {
+                let (k0, kb) = (blk * KBLOCK, KBLOCK.min(n - blk * KBLOCK));
+                for (k, wk) in w[9 * k0..9 * (k0 + kb)].chunks_exact(9).enumerate() {
+                    for (tap, &v) in wk.iter().enumerate() {
+                        g[tap * KBLOCK + k] = v;
+                    }
+                }
+                // (g G^T)[r][b] in plane 6r + b, then (G g G^T)[a][b] in plane 6a + b of the
+                // block's [36, kb].
+                let mut u = vec![T::zero(); 36 * kb];
+                for r in 0..3 {
+                    let src = std::array::from_fn(|s| &g[(3 * r + s) * KBLOCK..][..kb]);
+                    apply(&G, planes(h, KBLOCK, 6 * r, 1, 0, kb), src);
+                }
+                for b in 0..6 {
+                    let src = std::array::from_fn(|r| &h[(6 * r + b) * KBLOCK..][..kb]);
+                    apply(&G, planes(&mut u, kb, b, 6, 0, kb), src);
+                }
+                u
+            },
+        )
+        .collect();
+    par_zeroed(36 * n, n.max(1), |plane, u| {
+        for (b, blk) in blocks.iter().enumerate() {
+            let kb = blk.len() / 36;
+            u[b * KBLOCK..][..kb].copy_from_slice(&blk[plane * kb..][..kb]);
         }
-        // (g G^T)[r][b] in plane 6r + b, then (G g G^T)[a][b] in plane 6a + b of u.
-        for r in 0..3 {
-            let src = std::array::from_fn(|s| &g[(3 * r + s) * KBLOCK..][..kb]);
-            apply(&G, planes(&mut h, KBLOCK, 6 * r, 1, 0, kb), src);
-        }
-        for b in 0..6 {
-            let src = std::array::from_fn(|r| &h[(6 * r + b) * KBLOCK..][..kb]);
-            apply(&G, planes(&mut u, n, b, 6, k0, kb), src);
-        }
-    }
-    u
+    })
 }
 
-/// dW[co][ci] = G^T dU[..][co][ci] G: the adjoint of [`weights`].
+/// dW[co][ci] = G^T dU[..][co][ci] G: the adjoint of [`weights`], blocks of kernels in
+/// parallel.
 fn weights_adj<T: Real>(du: &[T], co: usize, ci: usize) -> Vec<T> {
     let n = co * ci;
     let mut dw = vec![T::zero(); 9 * n];
-    let (mut cols, mut g) = (vec![T::zero(); 18 * KBLOCK], vec![T::zero(); 9 * KBLOCK]);
-    for k0 in (0..n).step_by(KBLOCK) {
-        let kb = KBLOCK.min(n - k0);
-        // (G^T dU)[r][b] in plane 6r + b, then (G^T dU G)[r][s] in plane 3r + s.
-        for b in 0..6 {
-            let src = std::array::from_fn(|a| &du[(6 * a + b) * n + k0..][..kb]);
-            apply(&GT, planes(&mut cols, KBLOCK, b, 6, 0, kb), src);
-        }
-        for r in 0..3 {
-            let src = std::array::from_fn(|b| &cols[(6 * r + b) * KBLOCK..][..kb]);
-            apply(&GT, planes(&mut g, KBLOCK, 3 * r, 1, 0, kb), src);
-        }
-        for (k, wk) in dw[9 * k0..9 * (k0 + kb)].chunks_exact_mut(9).enumerate() {
-            for (tap, v) in wk.iter_mut().enumerate() {
-                *v = g[tap * KBLOCK + k];
+    dw.par_chunks_mut(9 * KBLOCK).enumerate().for_each_init(
+        || (vec![T::zero(); 18 * KBLOCK], vec![T::zero(); 9 * KBLOCK]),
+        |(cols, g), (blk, dwb)| {
+            let (k0, kb) = (blk * KBLOCK, dwb.len() / 9);
+            // (G^T dU)[r][b] in plane 6r + b, then (G^T dU G)[r][s] in plane 3r + s.
+            for b in 0..6 {
+                let src = std::array::from_fn(|a| &du[(6 * a + b) * n + k0..][..kb]);
+                apply(&GT, planes(cols, KBLOCK, b, 6, 0, kb), src);
             }
-        }
-    }
+            for r in 0..3 {
+                let src = std::array::from_fn(|b| &cols[(6 * r + b) * KBLOCK..][..kb]);
+                apply(&GT, planes(g, KBLOCK, 3 * r, 1, 0, kb), src);
+            }
+            for (k, wk) in dwb.chunks_exact_mut(9).enumerate() {
+                for (tap, v) in wk.iter_mut().enumerate() {
+                    *v = g[tap * KBLOCK + k];
+                }
+            }
+        },
+    );
     dw
 }
 
