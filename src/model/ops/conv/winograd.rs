@@ -14,6 +14,8 @@ use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
 use crate::model::ops::{par_zeroed, par_zeroed_with};
 use gemm::Parallelism;
 use rayon::prelude::*;
+use std::any::Any;
+use std::cell::RefCell;
 
 /// A chunk's transformed input and output together hold at most this many elements, unless
 /// that is fewer than `MIN_TILES` tiles (the gemms' column count; an image or its last chunk
@@ -422,17 +424,63 @@ struct Bufs<T> {
     pad: Vec<T>,
 }
 
-impl<T: Real> Bufs<T> {
+thread_local! {
+    /// Scratch of finished tasks, for the thread's next: allocating and zeroing a few MB per
+    /// task and layer cost ~2 % of a forward pass. Stale contents are harmless, as within one
+    /// task, which reuses its buffers across chunks and images: every transform writes what
+    /// it reads, and the padded gradient planes are cleared per image.
+    static SPARE: RefCell<Vec<Box<dyn Any>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Scratch sets kept per thread.
+const SPARE_MAX: usize = 2;
+
+/// A task's scratch, handed back to the thread's spares when the task ends.
+struct Scratch<T: Real>(Option<Bufs<T>>);
+
+impl<T: Real> Scratch<T> {
     fn new(t: &Tiles, pad: bool) -> Self {
         let tc = t.chunk_tiles();
-        Bufs {
-            v: vec![T::zero(); 36 * t.ci * tc],
-            m: vec![T::zero(); 36 * t.co * tc],
-            // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles, or
-            // input_transform's 36 and a row's 4 column phases.
-            rows: vec![T::zero(); (42 * tc).max(36 * tc + 4 * (t.tw + 1))],
-            pad: vec![T::zero(); if pad { t.ci * t.pad_plane() } else { 0 }],
+        let spare = SPARE.with(|s| {
+            let mut s = s.borrow_mut();
+            let i = s.iter().position(|b| b.is::<Bufs<T>>())?;
+            s.swap_remove(i).downcast::<Bufs<T>>().ok()
+        });
+        let mut b = spare.map_or_else(|| Bufs { v: vec![], m: vec![], rows: vec![], pad: vec![] }, |b| *b);
+        b.v.resize(36 * t.ci * tc, T::zero());
+        b.m.resize(36 * t.co * tc, T::zero());
+        // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles, or
+        // input_transform's 36 and a row's 4 column phases.
+        b.rows.resize((42 * tc).max(36 * tc + 4 * (t.tw + 1)), T::zero());
+        b.pad.resize(if pad { t.ci * t.pad_plane() } else { 0 }, T::zero());
+        Scratch(Some(b))
+    }
+}
+
+impl<T: Real> Drop for Scratch<T> {
+    fn drop(&mut self) {
+        if let Some(b) = self.0.take() {
+            // At thread exit the list may be gone; a set not kept is freed here.
+            let _ = SPARE.try_with(|s| {
+                let mut s = s.borrow_mut();
+                if s.len() < SPARE_MAX {
+                    s.push(Box::new(b));
+                }
+            });
         }
+    }
+}
+
+impl<T: Real> std::ops::Deref for Scratch<T> {
+    type Target = Bufs<T>;
+    fn deref(&self) -> &Bufs<T> {
+        self.0.as_ref().expect("scratch is present until dropped")
+    }
+}
+
+impl<T: Real> std::ops::DerefMut for Scratch<T> {
+    fn deref_mut(&mut self) -> &mut Bufs<T> {
+        self.0.as_mut().expect("scratch is present until dropped")
     }
 }
 
@@ -499,7 +547,7 @@ pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], w: &[T]) -> Vec<T> {
     par_zeroed_with(
         g.b * g.co * g.np(),
         g.co * g.np(),
-        || Bufs::new(&t, false),
+        || Scratch::new(&t, false),
         |s, b, yb| fwd_image(&t, &u, &x[b * g.x_len()..][..g.x_len()], yb, s, par),
     )
 }
@@ -515,7 +563,7 @@ pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: Bwd
         .zip(du.par_iter_mut())
         .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
         .for_each_init(
-            || Bufs::new(&t, need.dx),
+            || Scratch::new(&t, need.dx),
             |s, ((dx, dw), (x, dy))| bwd_image(&t, need, &u, BwdIo { x, dy, dx, dw }, s, par),
         );
     if need.dw {
@@ -532,8 +580,25 @@ mod tests {
     use crate::model::ops::gradcheck::uniform;
     use candle_core::{Shape, Tensor};
 
+    /// Fills the scratch every thread keeps with NaN, so that a transform that read what it
+    /// had not written would show.
+    fn poison_spares() {
+        let poison = || {
+            SPARE.with(|s| {
+                for b in s.borrow_mut().iter_mut().filter_map(|b| b.downcast_mut::<Bufs<f64>>()) {
+                    for v in [&mut b.v, &mut b.m, &mut b.rows, &mut b.pad] {
+                        v.fill(f64::NAN);
+                    }
+                }
+            })
+        };
+        rayon::broadcast(|_| poison());
+        poison();
+    }
+
     /// Every chunking (one tile row per chunk up to all in one), odd and even sizes and a
-    /// 1x1 image: y, dX and dW against candle's conv2d and its backward, in f64.
+    /// 1x1 image: y, dX and dW against candle's conv2d and its backward, in f64, each call
+    /// on the scratch left by the one before, poisoned.
     #[test]
     fn every_chunking_gives_the_convolution_and_its_gradients() {
         for (i, &(b, ci, co, h, w)) in
@@ -554,13 +619,16 @@ mod tests {
             assert_eq!(all.rows, all.th, "case {i}: small images take one chunk");
             for rows in 1..=all.th {
                 let t = Tiles { rows, ..all };
+                poison_spares();
                 let y = forward(&g, t, &xs, &ws);
                 let (mut dx, mut dw) = (vec![0f64; xs.len()], vec![0f64; ws.len()]);
                 let (xv, dy) = (&xs[..], &cot[..]);
+                poison_spares();
                 backward(&g, t, Need { dx: true, dw: true }, &ws, BwdIo { x: xv, dy, dx: &mut dx, dw: &mut dw });
                 // Each gradient alone (the first layer needs no dX) is the same.
                 for need in [Need { dx: true, dw: false }, Need { dx: false, dw: true }] {
                     let (mut dx1, mut dw1) = (vec![0f64; xs.len()], vec![0f64; ws.len()]);
+                    poison_spares();
                     backward(&g, t, need, &ws, BwdIo { x: xv, dy, dx: &mut dx1, dw: &mut dw1 });
                     assert!(!need.dx || dx1 == dx, "case {i}: dX alone");
                     assert!(!need.dw || dw1 == dw, "case {i}: dW alone");
