@@ -447,12 +447,17 @@ impl<T: Real> Scratch<T> {
             s.swap_remove(i).downcast::<Bufs<T>>().ok()
         });
         let mut b = spare.map_or_else(|| Bufs { v: vec![], m: vec![], rows: vec![], pad: vec![] }, |b| *b);
-        b.v.resize(36 * t.ci * tc, T::zero());
-        b.m.resize(36 * t.co * tc, T::zero());
+        // A buffer too small is replaced: growing it would copy its stale contents.
+        let fit = |v: &mut Vec<T>, n: usize| match v.capacity() >= n {
+            true => v.resize(n, T::zero()),
+            false => *v = vec![T::zero(); n],
+        };
+        fit(&mut b.v, 36 * t.ci * tc);
+        fit(&mut b.m, 36 * t.co * tc);
         // The most a transform takes: input_adjoint's 42 planes of a chunk's tiles, or
         // input_transform's 36 and a row's 4 column phases.
-        b.rows.resize((42 * tc).max(36 * tc + 4 * (t.tw + 1)), T::zero());
-        b.pad.resize(if pad { t.ci * t.pad_plane() } else { 0 }, T::zero());
+        fit(&mut b.rows, (42 * tc).max(36 * tc + 4 * (t.tw + 1)));
+        fit(&mut b.pad, if pad { t.ci * t.pad_plane() } else { 0 });
         Scratch(Some(b))
     }
 }
