@@ -1,9 +1,10 @@
 //! Dense layers on rows, y = x W^T for PyTorch's [out, in] weights or y = x W for [in, out]
 //! ones, as one op. Each product calls the gemm crate as candle's matmul does (the same
 //! strides, the output written without being read, beta 1, rayon on candle's thread count),
-//! so the bits are candle's; but the output is not zeroed on the calling thread first (candle's matmul makes a
-//! `vec![0; m n]` that gemm then overwrites), and a training graph holds one node where
-//! `x.matmul(&w.t())` made two, each with a gradient candle zeroes and adds into.
+//! so the bits are candle's; but the output is not zeroed on the calling thread first
+//! (candle's matmul makes a `vec![0; m n]` that gemm then overwrites), and a training graph
+//! holds one node where `x.matmul(&w.t())` made two, each with a gradient candle zeroes and
+//! adds into.
 
 use super::{fwd2, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
