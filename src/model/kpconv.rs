@@ -77,13 +77,12 @@ const M: usize = 15;
 
 impl KpConv {
     pub fn new(cin: usize, cout: usize, radius: f64, vb: &VarBuilder) -> Result<Self> {
-        let m = M;
         // torch's kaiming_uniform(a = sqrt 5) on a [M, Cin, Cout] tensor: fan_in = Cin * Cout.
         let bound = ((cin * cout) as f64).powf(-0.5);
-        let w = vb.get_with_hints((m, cin, cout), "weights", Init::Uniform { lo: -bound, up: bound })?;
-        let kp = vb.get_with_hints((m, 3), KERNEL_POINTS, Init::Const(radius))?.detach();
+        let w = vb.get_with_hints((M, cin, cout), "weights", Init::Uniform { lo: -bound, up: bound })?;
+        let kp = vb.get_with_hints((M, 3), KERNEL_POINTS, Init::Const(radius))?.detach();
         let kernel = kp.to_dtype(DType::F32)?.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
-        Ok(KpConv { w: w.reshape((m * cin, cout))?, kernel, extent: EXTENT * radius as f32 })
+        Ok(KpConv { w: w.reshape((M * cin, cout))?, kernel, extent: EXTENT * radius as f32 })
     }
 
     /// out = sum_m W_m^T (sum_nb h x_nb), divided by the count of neighbours whose feature

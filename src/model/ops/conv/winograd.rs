@@ -150,7 +150,7 @@ fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
             },
         )
         .collect();
-    par_zeroed(36 * n, n.max(1), |plane, u| {
+    par_zeroed(36 * n, n, |plane, u| {
         for (b, blk) in blocks.iter().enumerate() {
             let kb = blk.len() / 36;
             u[b * KBLOCK..][..kb].copy_from_slice(&blk[plane * kb..][..kb]);
@@ -415,7 +415,7 @@ crate::cpu::avx2_dispatch! {
     }
 }
 
-/// Per-worker buffers: a chunk's transformed input (or its gradient) and output (or its
+/// A task's buffers: a chunk's transformed input (or its gradient) and output (or its
 /// gradient), the transforms' scratch planes, and in backward the padded gradient planes.
 struct Bufs<T> {
     v: Vec<T>,
@@ -432,7 +432,8 @@ thread_local! {
     static SPARE: RefCell<Vec<Box<dyn Any>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Scratch sets kept per thread.
+/// Scratch sets kept per thread, each at most about CHUNK_ELEMS values and a row's phases
+/// (4 MB in f32): held until the thread ends.
 const SPARE_MAX: usize = 2;
 
 /// A task's scratch, handed back to the thread's spares when the task ends.
@@ -448,9 +449,12 @@ impl<T: Real> Scratch<T> {
         });
         let mut b = spare.map_or_else(|| Bufs { v: vec![], m: vec![], rows: vec![], pad: vec![] }, |b| *b);
         // A buffer too small is replaced: growing it would copy its stale contents.
-        let fit = |v: &mut Vec<T>, n: usize| match v.capacity() >= n {
-            true => v.resize(n, T::zero()),
-            false => *v = vec![T::zero(); n],
+        let fit = |v: &mut Vec<T>, n: usize| {
+            if v.capacity() >= n {
+                v.resize(n, T::zero())
+            } else {
+                *v = vec![T::zero(); n]
+            }
         };
         fit(&mut b.v, 36 * t.ci * tc);
         fit(&mut b.m, 36 * t.co * tc);
@@ -585,27 +589,29 @@ mod tests {
     use crate::model::ops::gradcheck::uniform;
     use candle_core::{Shape, Tensor};
 
-    /// Fills the scratch every thread keeps with NaN, so that a transform that read what it
-    /// had not written would show.
+    /// Fills this thread's spare scratch with NaN to its capacity, so that a transform that
+    /// read what it had not written would show.
     fn poison_spares() {
-        let poison = || {
-            SPARE.with(|s| {
-                for b in s.borrow_mut().iter_mut().filter_map(|b| b.downcast_mut::<Bufs<f64>>()) {
-                    for v in [&mut b.v, &mut b.m, &mut b.rows, &mut b.pad] {
-                        v.fill(f64::NAN);
-                    }
+        SPARE.with(|s| {
+            for b in s.borrow_mut().iter_mut().filter_map(|b| b.downcast_mut::<Bufs<f64>>()) {
+                for v in [&mut b.v, &mut b.m, &mut b.rows, &mut b.pad] {
+                    v.resize(v.capacity(), f64::NAN);
+                    v.fill(f64::NAN);
                 }
-            })
-        };
-        rayon::broadcast(|_| poison());
-        poison();
+            }
+        })
     }
 
     /// Every chunking (one tile row per chunk up to all in one), odd and even sizes and a
-    /// 1x1 image: y, dX and dW against candle's conv2d and its backward, in f64, each call
-    /// on the scratch left by the one before, poisoned.
+    /// 1x1 image: y, dX and dW against candle's conv2d and its backward, in f64. On one
+    /// worker thread, so that each call takes the scratch the one before left, poisoned;
+    /// chunkings from the largest down, so that it fits.
     #[test]
     fn every_chunking_gives_the_convolution_and_its_gradients() {
+        rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(every_chunking_on_this_thread);
+    }
+
+    fn every_chunking_on_this_thread() {
         for (i, &(b, ci, co, h, w)) in
             [(2, 3, 5, 7, 9), (1, 4, 2, 10, 5), (1, 2, 3, 8, 12), (1, 2, 3, 3, 6), (1, 2, 2, 2, 7), (2, 2, 3, 1, 1)]
                 .iter()
@@ -622,7 +628,7 @@ mod tests {
             let g = Geom::new(x.shape(), wt.shape(), 1, 1).unwrap();
             let all = Tiles::new(&g);
             assert_eq!(all.rows, all.th, "case {i}: small images take one chunk");
-            for rows in 1..=all.th {
+            for rows in (1..=all.th).rev() {
                 let t = Tiles { rows, ..all };
                 poison_spares();
                 let y = forward(&g, t, &xs, &ws);
