@@ -1,6 +1,6 @@
 //! Dense layers on rows, y = x W^T for PyTorch's [out, in] weights or y = x W for [in, out]
 //! ones, as one op. Each product calls the gemm crate as candle's matmul does (the same
-//! strides, the output written without being read, beta 1, rayon on candle's thread count),
+//! strides, the output written without being read, beta 1, rayon on the pool's threads),
 //! so the bits are candle's; but the output is not zeroed on the calling thread first
 //! (candle's matmul makes a `vec![0; m n]` that gemm then overwrites), and a training graph
 //! holds one node where `x.matmul(&w.t())` made two, each with a gradient candle zeroes and
@@ -29,10 +29,10 @@ fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize,
     }
     assert!(a.fits(m, k) && b.fits(k, n), "linear: gemm operands out of bounds (m {m}, n {n}, k {k})");
     dst.reserve_exact(m * n);
-    // candle's count (RAYON_NUM_THREADS, else the CPUs), read once: finding the CPUs reads
-    // /proc and /sys on every call.
-    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    let threads = *THREADS.get_or_init(candle_core::utils::get_num_threads);
+    // The pool's threads (as the convolutions), which follow `--jobs`; candle's count reads
+    // /proc and /sys on every call and ignores it. gemm does not split k across threads, so
+    // the bits do not depend on the count.
+    let threads = rayon::current_num_threads();
     let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: a and b fit their slices (asserted above); dst has room for the m x n result
     // (row stride n) and aliases neither operand. Without `acc` gemm writes every element
@@ -182,6 +182,17 @@ mod tests {
         let ours = vjp(&[x.clone(), w_io.clone()], |t| linear(&t[0], &t[1], Weight::InOut));
         let candle = vjp(&[x, w_io], |t| t[0].matmul(&t[1]));
         assert_eq!(bits(&ours), bits(&candle), "[in, out] weight");
+    }
+
+    /// The pool's thread count splits the work, never a sum: one thread gives the same bits.
+    #[test]
+    fn linear_bits_do_not_depend_on_the_threads() {
+        let x = uniform(&[2000, 64], -1.0, 1.0, 205).to_dtype(DType::F32).unwrap();
+        let w = uniform(&[96, 64], -1.0, 1.0, 206).to_dtype(DType::F32).unwrap();
+        let run = || vjp(&[x.clone(), w.clone()], |t| linear(&t[0], &t[1], Weight::OutIn));
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+        let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap().install(run);
+        assert_eq!(bits(&one), bits(&three));
     }
 
     #[test]
