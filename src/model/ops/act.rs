@@ -2,7 +2,7 @@
 //! (its mask is x >= 0) and its leaky_relu, built from maximum/minimum, passes both branches
 //! there (1.1 x). Here the masks are x > 0, and each activation is one fused, parallel op.
 
-use super::{fwd1, fwd2, par_written, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -31,15 +31,12 @@ pub(super) fn leak<T: Real>(a: T, x: T, s: T) -> T {
 
 /// out[i] = a[i] where x[i] > 0, else a[i] s, in parallel chunks.
 fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
-    // SAFETY: the zip writes every element of the chunk (a and x are at least as long).
-    unsafe {
-        par_written(a.len(), TASK, |t, o| {
-            let (a, x) = (&a[t * TASK..][..o.len()], &x[t * TASK..][..o.len()]);
-            for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
-                o.write(leak(a, x, s));
-            }
-        })
-    }
+    par_zeroed(a.len(), TASK, |t, o| {
+        let (a, x) = (&a[t * TASK..][..o.len()], &x[t * TASK..][..o.len()]);
+        for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
+            *o = leak(a, x, s);
+        }
+    })
 }
 
 /// The gradient of a fused op whose last step was a leaky ReLU of slope s >= 0, from its
@@ -157,16 +154,13 @@ impl Kernel2 for AddLeaky {
             bail!("add + leaky relu: shapes {sa:?} and {sb:?}");
         }
         let s = T::from_f64(self.0);
-        // SAFETY: the zip writes every element of the chunk (a and b are at least as long).
-        let out = unsafe {
-            par_written(a.len(), TASK, |t, o| {
-                let (a, b) = (&a[t * TASK..][..o.len()], &b[t * TASK..][..o.len()]);
-                for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                    let v = a + b;
-                    o.write(leak(v, v, s));
-                }
-            })
-        };
+        let out = par_zeroed(a.len(), TASK, |t, o| {
+            let (a, b) = (&a[t * TASK..][..o.len()], &b[t * TASK..][..o.len()]);
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                let v = a + b;
+                *o = leak(v, v, s);
+            }
+        });
         Ok((out, sa.clone()))
     }
 }

@@ -2,7 +2,7 @@
 //! and two interpolation-matrix products are slow for many small planes). Each output pixel
 //! blends four input taps; the backward scatters the gradient back along the same taps.
 
-use super::{fwd1, par_written, par_zeroed, Kernel1, Real};
+use super::{fwd1, par_zeroed, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 /// Per output index along one axis: the two input taps and the weight of the second.
@@ -34,21 +34,18 @@ impl Kernel1 for Up2 {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (planes, h, w) = dims(shape)?;
         let (th, tw) = (taps(h), taps(w));
-        // SAFETY: the taps cover the 2h x 2w output plane, each position written once.
-        let out = unsafe {
-            par_written(planes * 4 * h * w, 4 * h * w, |plane, o| {
-                let p = &x[plane * h * w..][..h * w];
-                for (i, &(r0, r1, ly)) in th.iter().enumerate() {
-                    let (ly, hy) = (T::from_f64(ly), T::from_f64(1.0 - ly));
-                    for (j, &(c0, c1, lx)) in tw.iter().enumerate() {
-                        let (lx, hx) = (T::from_f64(lx), T::from_f64(1.0 - lx));
-                        let top = hx * p[r0 * w + c0] + lx * p[r0 * w + c1];
-                        let bottom = hx * p[r1 * w + c0] + lx * p[r1 * w + c1];
-                        o[i * 2 * w + j].write(hy * top + ly * bottom);
-                    }
+        let out = par_zeroed(planes * 4 * h * w, 4 * h * w, |plane, o| {
+            let p = &x[plane * h * w..][..h * w];
+            for (i, &(r0, r1, ly)) in th.iter().enumerate() {
+                let (ly, hy) = (T::from_f64(ly), T::from_f64(1.0 - ly));
+                for (j, &(c0, c1, lx)) in tw.iter().enumerate() {
+                    let (lx, hx) = (T::from_f64(lx), T::from_f64(1.0 - lx));
+                    let top = hx * p[r0 * w + c0] + lx * p[r0 * w + c1];
+                    let bottom = hx * p[r1 * w + c0] + lx * p[r1 * w + c1];
+                    o[i * 2 * w + j] = hy * top + ly * bottom;
                 }
-            })
-        };
+            }
+        });
         let d = shape.dims();
         Ok((out, Shape::from((d[0], d[1], 2 * h, 2 * w))))
     }

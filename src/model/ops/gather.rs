@@ -2,7 +2,7 @@
 //! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
 //! here, since candle's scatter_add backward is broken on the CPU.
 
-use super::{fwd1, fwd2, par_written, par_zeroed, par_zeroed_with, put, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, par_zeroed_with, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -39,18 +39,14 @@ impl Kernel1 for GatherRows {
         if let Some(&j) = self.idx.iter().find(|&&j| j as usize > m) {
             bail!("gather_rows: index {j} beyond the shadow index {m}");
         }
-        // SAFETY: a chunk holds whole rows, one per index from t GATHER_ROWS on, and each is
-        // written: a copy of row j, or zeros for the shadow index.
-        let out = unsafe {
-            par_written(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
-                for (o, &j) in o.chunks_exact_mut(c.max(1)).zip(&self.idx[t * GATHER_ROWS..]) {
-                    match (j as usize) < m {
-                        true => put(o, &x[j as usize * c..][..c]),
-                        false => o.fill(std::mem::MaybeUninit::new(T::zero())),
-                    }
+        // Rows of the shadow stay zero.
+        let out = par_zeroed(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
+            for (o, &j) in o.chunks_exact_mut(c.max(1)).zip(&self.idx[t * GATHER_ROWS..]) {
+                if (j as usize) < m {
+                    o.copy_from_slice(&x[j as usize * c..][..c]);
                 }
-            })
-        };
+            }
+        });
         Ok((out, Shape::from((self.idx.len(), c))))
     }
 }

@@ -4,7 +4,7 @@
 //! fusion and decoder step), where candle's copies run on one thread while the others wait
 //! (about 5 % of a features run).
 
-use super::{fwd1, fwd2, par_written, put, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// Output rows (of A values each) per parallel task: the task reads its input in runs of up
@@ -17,23 +17,20 @@ struct SwapLast;
 impl Kernel1 for SwapLast {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let &[s, a, b] = shape.dims() else { bail!("swap_last: expected [S, A, B], got {:?}", shape.dims()) };
-        // SAFETY: the loops below write every (row, ai) of the chunk's rows.
-        let out = unsafe {
-            par_written(s * a * b, ROWS * a, |t, o| {
-                // Output row r is (plane, column) = divmod(t ROWS + r, B); it reads x[plane, :, column].
-                let mut base = [0usize; ROWS];
-                let rows = o.len() / a;
-                for (r, at) in base[..rows].iter_mut().enumerate() {
-                    let g = t * ROWS + r;
-                    *at = g / b * a * b + g % b;
+        let out = par_zeroed(s * a * b, ROWS * a, |t, o| {
+            // Output row r is (plane, column) = divmod(t ROWS + r, B); it reads x[plane, :, column].
+            let mut base = [0usize; ROWS];
+            let rows = o.len() / a;
+            for (r, at) in base[..rows].iter_mut().enumerate() {
+                let g = t * ROWS + r;
+                *at = g / b * a * b + g % b;
+            }
+            for ai in 0..a {
+                for (r, &at) in base[..rows].iter().enumerate() {
+                    o[r * a + ai] = x[at + ai * b];
                 }
-                for ai in 0..a {
-                    for (r, &at) in base[..rows].iter().enumerate() {
-                        o[r * a + ai].write(x[at + ai * b]);
-                    }
-                }
-            })
-        };
+            }
+        });
         Ok((out, Shape::from((s, b, a))))
     }
 }
@@ -58,21 +55,16 @@ pub fn swap_last(x: &Tensor) -> Result<Tensor> {
 /// Values per parallel task of the concatenation and its split.
 const CHUNK: usize = 1 << 15;
 
-/// Fills all of o, the values from `start` on of a tensor whose outer index runs over rows of
+/// Fills o, the values from `start` on of a tensor whose outer index runs over rows of
 /// `row` values: position r of a row comes from `src(outer, r)`, a slice that is contiguous up
-/// to the end of the row's part that r is in (never empty). Copies run by run.
-fn copy_runs<'a, T: Real>(
-    o: &mut [std::mem::MaybeUninit<T>],
-    start: usize,
-    row: usize,
-    src: impl Fn(usize, usize) -> &'a [T],
-) {
+/// to the end of the row's part that r is in. Copies run by run.
+fn copy_runs<'a, T: Real>(o: &mut [T], start: usize, row: usize, src: impl Fn(usize, usize) -> &'a [T]) {
     let mut done = 0;
     while done < o.len() {
         let p = start + done;
         let run = src(p / row, p % row);
         let n = run.len().min(o.len() - done);
-        put(&mut o[done..done + n], &run[..n]);
+        o[done..done + n].copy_from_slice(&run[..n]);
         done += n;
     }
 }
@@ -93,15 +85,12 @@ impl Kernel2 for Cat1 {
     fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
         let (n, ca, cb, inner) = cat_dims(sa, sb)?;
         let (la, lb) = (ca * inner, cb * inner);
-        // SAFETY: copy_runs fills the whole chunk.
-        let out = unsafe {
-            par_written(n * (la + lb), CHUNK, |t, o| {
-                copy_runs(o, t * CHUNK, la + lb, |i, r| match r < la {
-                    true => &a[i * la + r..(i + 1) * la],
-                    false => &b[i * lb + r - la..(i + 1) * lb],
-                })
+        let out = par_zeroed(n * (la + lb), CHUNK, |t, o| {
+            copy_runs(o, t * CHUNK, la + lb, |i, r| match r < la {
+                true => &a[i * la + r..(i + 1) * la],
+                false => &b[i * lb + r - la..(i + 1) * lb],
             })
-        };
+        });
         let mut dims = sa.dims().to_vec();
         dims[1] = ca + cb;
         Ok((out, Shape::from(dims)))
@@ -139,12 +128,9 @@ impl Kernel1 for Part {
         }
         let inner: usize = d[2..].iter().product();
         let (row, l, off) = (d[1] * inner, self.len * inner, self.from * inner);
-        // SAFETY: copy_runs fills the whole chunk.
-        let out = unsafe {
-            par_written(d[0] * l, CHUNK, |t, o| {
-                copy_runs(o, t * CHUNK, l, |i, r| &x[i * row + off + r..i * row + off + l])
-            })
-        };
+        let out = par_zeroed(d[0] * l, CHUNK, |t, o| {
+            copy_runs(o, t * CHUNK, l, |i, r| &x[i * row + off + r..i * row + off + l])
+        });
         let mut dims = d.to_vec();
         dims[1] = self.len;
         Ok((out, Shape::from(dims)))

@@ -62,36 +62,6 @@ pub(crate) fn par_zeroed_with<T: Real, S>(
     v
 }
 
-/// [`par_zeroed`] for kernels that write every value of their chunk and read none of it
-/// before writing: the chunks come uninitialised, which saves a pass over the output (the
-/// zeroing of such outputs was ~5 % of a features run and of a training step,
-/// docs/BENCHMARKS.md).
-///
-/// # Safety
-/// `f(t, chunk)` must initialise every element of `chunk` (or panic).
-pub(crate) unsafe fn par_written<T: Real>(
-    len: usize,
-    chunk: usize,
-    f: impl Fn(usize, &mut [std::mem::MaybeUninit<T>]) + Sync,
-) -> Vec<T> {
-    use rayon::prelude::*;
-    let mut v: Vec<T> = Vec::with_capacity(len);
-    v.spare_capacity_mut()[..len].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(t, c)| f(t, c));
-    // SAFETY: the chunks cover 0..len and the caller's f initialised each (a panic in f
-    // unwinds past this, leaving the length 0).
-    unsafe { v.set_len(len) };
-    v
-}
-
-/// dst = src for an uninitialised dst (`write_copy_of_slice`, stable only since Rust 1.93).
-#[inline]
-pub(crate) fn put<T: Copy>(dst: &mut [std::mem::MaybeUninit<T>], src: &[T]) {
-    assert_eq!(dst.len(), src.len(), "put: lengths differ");
-    for (d, &s) in dst.iter_mut().zip(src) {
-        d.write(s);
-    }
-}
-
 /// A read-only strided matrix: element (r, c) at data[r rs + c cs].
 #[derive(Clone, Copy)]
 pub(crate) struct Mat<'a, T> {
@@ -199,23 +169,5 @@ mod tests {
         });
         assert_eq!(v, (0..10).map(|i| i as f64).collect::<Vec<_>>());
         assert!(super::par_zeroed::<f32>(0, 4, |_, _| panic!("no chunk of an empty output")).is_empty());
-    }
-
-    /// Chunks cover the output in order, the last one short; `put` copies into them.
-    #[test]
-    fn par_written_covers_the_output_with_its_chunks() {
-        let src: Vec<f64> = (0..10).map(|i| i as f64 * 1.5).collect();
-        let lens = std::sync::Mutex::new(Vec::new());
-        // SAFETY: put writes every element of each chunk.
-        let v: Vec<f64> = unsafe {
-            super::par_written(10, 4, |t, c| {
-                lens.lock().unwrap().push((t, c.len()));
-                super::put(c, &src[t * 4..t * 4 + c.len()]);
-            })
-        };
-        assert_eq!(v, src);
-        let mut lens = lens.into_inner().unwrap();
-        lens.sort();
-        assert_eq!(lens, [(0, 4), (1, 4), (2, 2)]);
     }
 }

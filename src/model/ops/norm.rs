@@ -12,7 +12,7 @@
 
 use super::act::{check_output_mask_slope, leak, leaky_grad};
 use super::linear::{self, Weight};
-use super::{fwd1, fwd2, par_written, par_zeroed, slice, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -129,37 +129,33 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], act: Optio
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
     let (slab, per) = (d.c * d.i, d.slabs());
     let task_len = slab * per;
-    // Without an activation, leak(y, y, 1) = y.
-    let s = T::from_f64(act.unwrap_or(1.0));
-    let f = |k0: T, a: T, k1: T, b: T, k2: T| {
-        let y = k0 * a + k1 * b + k2;
-        leak(y, y, s)
-    };
-    // SAFETY: a task is whole slabs (the output's length is a multiple of a slab), and each
-    // slab's channels (d.i == 1) or planes of d.i values are written in full.
-    unsafe {
-        par_written(d.len(), task_len, |task, ot| {
-            let (ut, vt) = (&u[task * task_len..][..ot.len()], &v[task * task_len..][..ot.len()]);
-            let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
-            for (j, ((os, us), vs)) in slabs.enumerate() {
-                let gc0 = (task * per + j) / d.o * d.c;
-                let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
-                if d.i == 1 {
-                    let vals = os.iter_mut().zip(us.iter().zip(vs));
-                    for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                        o.write(f(k0, a, k1, b, k2));
-                    }
-                } else {
-                    let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
-                    for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                        for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                            o.write(f(k0, a, k1, b, k2));
-                        }
+    let act = act.map(T::from_f64);
+    par_zeroed(d.len(), task_len, |task, ot| {
+        let (ut, vt) = (&u[task * task_len..][..ot.len()], &v[task * task_len..][..ot.len()]);
+        let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
+        for (j, ((os, us), vs)) in slabs.enumerate() {
+            let gc0 = (task * per + j) / d.o * d.c;
+            let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
+            if d.i == 1 {
+                let vals = os.iter_mut().zip(us.iter().zip(vs));
+                for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                    *o = k0 * a + k1 * b + k2;
+                }
+            } else {
+                let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
+                for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                    for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
+                        *o = k0 * a + k1 * b + k2;
                     }
                 }
             }
-        })
-    }
+            if let Some(s) = act {
+                for o in os.iter_mut() {
+                    *o = leak(*o, *o, s);
+                }
+            }
+        }
+    })
 }
 
 /// Mean and biased variance per (g, c): [2, G, C]. One pass of sums shifted by the plane's
@@ -473,27 +469,20 @@ pub fn batch_norm_train(
 struct ChannelBias(Dims);
 
 impl Kernel2 for ChannelBias {
-    fn run<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
+    fn run<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], _sb: &Shape) -> Result<(Vec<T>, Shape)> {
         let d = self.0;
         d.check(sx, "channel bias")?;
-        if b.len() != d.c {
-            bail!("channel bias: bias {:?} for {} channels", sb.dims(), d.c);
-        }
         let (slab, per) = (d.c * d.i, d.slabs());
-        // SAFETY: a task is whole slabs, and every plane of a slab is written (b has a value
-        // per channel, checked above).
-        let out = unsafe {
-            par_written(d.len(), slab * per, |task, ot| {
-                let xt = &x[task * slab * per..][..ot.len()];
-                for (os, xs) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)) {
-                    for ((op, xp), &bc) in os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b) {
-                        for (o, &v) in op.iter_mut().zip(xp) {
-                            o.write(v + bc);
-                        }
+        let out = par_zeroed(d.len(), slab * per, |task, ot| {
+            let xt = &x[task * slab * per..][..ot.len()];
+            for (os, xs) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)) {
+                for ((op, xp), &bc) in os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b) {
+                    for (o, &v) in op.iter_mut().zip(xp) {
+                        *o = v + bc;
                     }
                 }
-            })
-        };
+            }
+        });
         Ok((out, sx.clone()))
     }
 }
