@@ -26,7 +26,9 @@ pub struct GatherRows {
     pub idx: Arc<Vec<u32>>,
 }
 
-/// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows.
+/// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows. Each of
+/// [`BWD_ROW_PARTS`] row ranges is summed by its own task, in index order, so the bits are a
+/// serial scatter's (it ran on the calling thread while the workers waited).
 #[derive(Clone)]
 struct ScatterRows {
     idx: Arc<Vec<u32>>,
@@ -54,15 +56,19 @@ impl Kernel1 for GatherRows {
 impl Kernel1 for ScatterRows {
     fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (_, c) = rows_cols(shape, "scatter_rows")?;
-        let mut out = vec![T::zero(); self.rows * c];
-        for (gi, &j) in g.chunks_exact(c.max(1)).zip(self.idx.iter()) {
-            let j = j as usize;
-            if j < self.rows {
-                for (o, &v) in out[j * c..(j + 1) * c].iter_mut().zip(gi) {
-                    *o += v;
+        let per = self.rows.div_ceil(BWD_ROW_PARTS).max(1);
+        let out = par_zeroed(self.rows * c, per * c.max(1), |p, d| {
+            let (first, rows) = (p * per, d.len() / c.max(1));
+            for (gi, &j) in g.chunks_exact(c.max(1)).zip(self.idx.iter()) {
+                // Rows before the range wrap to large offsets; the shadow is past every range.
+                let r = (j as usize).wrapping_sub(first);
+                if r < rows {
+                    for (o, &v) in d[r * c..(r + 1) * c].iter_mut().zip(gi) {
+                        *o += v;
+                    }
                 }
             }
-        }
+        });
         Ok((out, Shape::from((self.rows, c))))
     }
 }
@@ -605,6 +611,32 @@ mod tests {
         assert_eq!(y[1], vec![0.0; 3]);
         assert_eq!(y[4], xv[3]);
         check(&[x], |t| gather_rows(&t[0], &ids), 12, 1e-6);
+    }
+
+    /// The partitioned backward against a serial scatter, bit for bit: rows in several ranges
+    /// (the last one short), repeated indices and the shadow.
+    #[test]
+    fn gather_rows_backward_matches_a_serial_scatter() {
+        let (m, c, n) = (4 * BWD_ROW_PARTS + 3, 5, 900);
+        let mut rng = crate::rng::Rng::new(37);
+        let ids: Vec<u32> = (0..n).map(|_| rng.below(m as u64 + 1) as u32).collect();
+        let gv: Vec<f32> = (0..n * c).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let mut want = vec![0f32; m * c];
+        for (i, &j) in ids.iter().enumerate() {
+            if (j as usize) < m {
+                for ch in 0..c {
+                    want[j as usize * c + ch] += gv[i * c + ch];
+                }
+            }
+        }
+        let dev = &candle_core::Device::Cpu;
+        let x = Var::from_tensor(&Tensor::zeros((m, c), candle_core::DType::F32, dev).unwrap()).unwrap();
+        let g = Tensor::from_vec(gv, (n, c), dev).unwrap();
+        let y = gather_rows(x.as_tensor(), &idx(&ids)).unwrap();
+        let grads = (y * g).unwrap().sum_all().unwrap().backward().unwrap();
+        let got: Vec<f32> = grads.get(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want));
     }
 
     #[test]
