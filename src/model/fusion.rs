@@ -14,13 +14,13 @@ use candle_nn::VarBuilder;
 /// f32 or f64, as every op of the network.
 pub fn image_rows(x: &Tensor) -> Result<Tensor> {
     let (s, c, h, w) = x.dims4()?;
-    swap_last(&x.reshape((s, c, h * w))?)?.reshape((s * h * w, c))
+    swap_last(x, (s, c, h * w), (s * h * w, c))
 }
 
 /// The inverse of [`image_rows`].
 pub fn rows_image(x: &Tensor, s: usize, h: usize, w: usize) -> Result<Tensor> {
     let c = x.dim(1)?;
-    swap_last(&x.reshape((s, h * w, c))?)?.reshape((s, c, h, w))
+    swap_last(x, (s, h * w, c), (s, c, h, w))
 }
 
 /// Geometric -> visual: gather each pixel's nearest point feature, unary to the image

@@ -11,12 +11,21 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape,
 /// to this many consecutive values of a row of B.
 const ROWS: usize = 32;
 
-/// [S, A, B] -> [S, B, A]; its backward is the same op with A and B swapped.
-struct SwapLast;
+/// A tensor read as [S, A, B], transposed to [S, B, A] and shaped `out`; its backward is the
+/// same op with A and B swapped, shaped as the argument. Taking the shapes as given (instead
+/// of reshapes around an [S, A, B] op) keeps reshape nodes out of a training graph: candle
+/// accumulates each node's gradient into a zeroed copy, a pass over the whole tensor.
+struct SwapLast {
+    sab: (usize, usize, usize),
+    out: Shape,
+}
 
 impl Kernel1 for SwapLast {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
-        let &[s, a, b] = shape.dims() else { bail!("swap_last: expected [S, A, B], got {:?}", shape.dims()) };
+        let (s, a, b) = self.sab;
+        if shape.elem_count() != s * a * b || self.out.elem_count() != s * a * b {
+            bail!("swap_last: {:?} read as [{s}, {a}, {b}] and shaped {:?}", shape.dims(), self.out.dims());
+        }
         let out = par_zeroed(s * a * b, ROWS * a, |t, o| {
             // Output row r is (plane, column) = divmod(t ROWS + r, B); it reads x[plane, :, column].
             let mut base = [0usize; ROWS];
@@ -31,7 +40,7 @@ impl Kernel1 for SwapLast {
                 }
             }
         });
-        Ok((out, Shape::from((s, b, a))))
+        Ok((out, self.out.clone()))
     }
 }
 
@@ -42,14 +51,16 @@ impl CustomOp1 for SwapLast {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd1(self, s, l)
     }
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(g.contiguous()?.apply_op1(SwapLast)?))
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let (s, a, b) = self.sab;
+        Ok(Some(g.contiguous()?.apply_op1(SwapLast { sab: (s, b, a), out: arg.shape().clone() })?))
     }
 }
 
-/// x [S, A, B] as [S, B, A], contiguous (`transpose(1, 2)` then `contiguous`); f32 or f64.
-pub fn swap_last(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(SwapLast)
+/// x read as [S, A, B] (`sab`), as [S, B, A] contiguous (`transpose(1, 2)` then `contiguous`)
+/// and then shaped `out`; f32 or f64.
+pub fn swap_last(x: &Tensor, sab: (usize, usize, usize), out: impl Into<Shape>) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(SwapLast { sab, out: out.into() })
 }
 
 /// Values per parallel task of the concatenation and its split.
@@ -191,10 +202,18 @@ mod tests {
         for dims in [[3, 5, 7], [2, 64, 45], [1, 1, 100], [4, 33, 1]] {
             let x = uniform(&dims, -1.0, 1.0, 5);
             let want: Vec<f64> = x.transpose(1, 2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let got = swap_last(&x).unwrap();
+            let got = swap_last(&x, (dims[0], dims[1], dims[2]), (dims[0], dims[2], dims[1])).unwrap();
             assert_eq!(got.dims(), &[dims[0], dims[2], dims[1]]);
             assert_eq!(got.flatten_all().unwrap().to_vec1::<f64>().unwrap(), want, "{dims:?}");
         }
-        check(&[uniform(&[2, 6, 37], -1.0, 1.0, 9)], |t| swap_last(&t[0]), 30, 1e-6);
+        check(&[uniform(&[2, 6, 37], -1.0, 1.0, 9)], |t| swap_last(&t[0], (2, 6, 37), (2, 37, 6)), 30, 1e-6);
+        // Read and shaped other than [S, A, B]: NCHW maps to pixel rows, and the gradient
+        // comes back in the argument's shape.
+        let x = uniform(&[2, 3, 4, 5], -1.0, 1.0, 10);
+        let want = x.reshape((2, 3, 20)).unwrap().transpose(1, 2).unwrap().reshape((40, 3)).unwrap();
+        let got = swap_last(&x, (2, 3, 20), (40, 3)).unwrap();
+        assert_eq!(got.to_vec2::<f64>().unwrap(), want.to_vec2::<f64>().unwrap());
+        check(&[x.clone()], |t| swap_last(&t[0], (2, 3, 20), (40, 3)), 30, 1e-6);
+        assert!(swap_last(&x, (2, 3, 21), (42, 3)).is_err(), "a shape that does not hold the tensor");
     }
 }
