@@ -28,7 +28,7 @@ pub struct GatherRows {
 
 /// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows. Each of
 /// [`BWD_ROW_PARTS`] row ranges is summed by its own task, in index order, so the bits are a
-/// serial scatter's (it ran on the calling thread while the workers waited).
+/// serial scatter's (which ran on the calling thread while the workers waited).
 #[derive(Clone)]
 struct ScatterRows {
     idx: Arc<Vec<u32>>,
@@ -229,7 +229,7 @@ impl Kernel1 for GatherMax {
     }
 }
 
-/// Row ranges of dx that [`GatherMaxBwd`] scatters into in parallel.
+/// Row ranges of dx that [`GatherMaxBwd`] and [`ScatterRows`] scatter into in parallel.
 const BWD_ROW_PARTS: usize = 4;
 
 /// Backward of [`GatherMax`] on (g, x): dx[argmax] += g, the argmax found again from the

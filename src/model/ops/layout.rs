@@ -14,7 +14,7 @@ const ROWS: usize = 32;
 /// A tensor read as [S, A, B], transposed to [S, B, A] and shaped `out`; its backward is the
 /// same op with A and B swapped, shaped as the argument. Taking the shapes as given (instead
 /// of reshapes around an [S, A, B] op) keeps reshape nodes out of a training graph: candle
-/// accumulates each node's gradient into a zeroed copy, a pass over the whole tensor.
+/// adds each node's gradient into a zeroed tensor of its size, two passes over it.
 struct SwapLast {
     sab: (usize, usize, usize),
     out: Shape,
@@ -215,5 +215,6 @@ mod tests {
         assert_eq!(got.to_vec2::<f64>().unwrap(), want.to_vec2::<f64>().unwrap());
         check(&[x.clone()], |t| swap_last(&t[0], (2, 3, 20), (40, 3)), 30, 1e-6);
         assert!(swap_last(&x, (2, 3, 21), (42, 3)).is_err(), "a shape that does not hold the tensor");
+        assert!(swap_last(&x, (2, 3, 20), (41, 3)).is_err(), "an output shape of another size");
     }
 }
