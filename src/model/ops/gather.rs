@@ -26,9 +26,9 @@ pub struct GatherRows {
     pub idx: Arc<Vec<u32>>,
 }
 
-/// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows. Each of
-/// [`BWD_ROW_PARTS`] row ranges is summed by its own task, in index order, so the bits are a
-/// serial scatter's (which ran on the calling thread while the workers waited).
+/// The transpose of [`GatherRows`]: out[idx[i]] += g[i], out has `rows` rows; in row ranges
+/// ([`scatter_in_row_ranges`]), in index order, so the bits are a serial scatter's (which ran
+/// on the calling thread while the workers waited).
 #[derive(Clone)]
 struct ScatterRows {
     idx: Arc<Vec<u32>>,
@@ -56,13 +56,9 @@ impl Kernel1 for GatherRows {
 impl Kernel1 for ScatterRows {
     fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (_, c) = rows_cols(shape, "scatter_rows")?;
-        let per = self.rows.div_ceil(BWD_ROW_PARTS).max(1);
-        let out = par_zeroed(self.rows * c, per * c.max(1), |p, d| {
-            let (first, rows) = (p * per, d.len() / c.max(1));
+        let out = scatter_in_row_ranges(self.rows, c, |range, d| {
             for (gi, &j) in g.chunks_exact(c.max(1)).zip(self.idx.iter()) {
-                // Rows before the range wrap to large offsets; the shadow is past every range.
-                let r = (j as usize).wrapping_sub(first);
-                if r < rows {
+                if let Some(r) = range.local(j) {
                     for (o, &v) in d[r * c..(r + 1) * c].iter_mut().zip(gi) {
                         *o += v;
                     }
@@ -232,6 +228,31 @@ impl Kernel1 for GatherMax {
 /// Row ranges of dx that [`GatherMaxBwd`] and [`ScatterRows`] scatter into in parallel.
 const BWD_ROW_PARTS: usize = 4;
 
+/// One task's rows of a scatter: `rows` rows from `first` on.
+#[derive(Clone, Copy)]
+struct RowRange {
+    first: usize,
+    rows: usize,
+}
+
+impl RowRange {
+    /// Row j's place in the range, if it lies there. Rows before the range wrap to large
+    /// offsets, and the shadow index (or u32::MAX) is past every range.
+    #[inline(always)]
+    fn local(self, j: u32) -> Option<usize> {
+        let r = (j as usize).wrapping_sub(self.first);
+        (r < self.rows).then_some(r)
+    }
+}
+
+/// An [M, C] gradient scattered in parallel: each of [`BWD_ROW_PARTS`] fixed row ranges gets
+/// its zeroed rows from `f(range, rows)`, which adds the terms landing there in term order. So
+/// every element sums its terms in the order of one serial scatter, whatever the threads.
+fn scatter_in_row_ranges<T: Real>(m: usize, c: usize, f: impl Fn(RowRange, &mut [T]) + Sync) -> Vec<T> {
+    let per = m.div_ceil(BWD_ROW_PARTS).max(1);
+    par_zeroed(m * c, per * c.max(1), |p, d| f(RowRange { first: p * per, rows: d.len() / c.max(1) }, d))
+}
+
 /// Backward of [`GatherMax`] on (g, x): dx[argmax] += g, the argmax found again from the
 /// forward's input x (read in place, queries in parallel). Each of a fixed number of row
 /// ranges of dx then takes the terms that land in it, in query order, so that every element
@@ -251,16 +272,10 @@ impl Kernel2 for GatherMaxBwd {
         arg.par_chunks_mut(c.max(1))
             .enumerate()
             .for_each_init(|| vec![T::zero(); c], |best, (i, a)| self.0.query_max(x, (m, c), i, &zeros, best, Some(a)));
-        let per = m.div_ceil(BWD_ROW_PARTS).max(1);
-        let dx = par_zeroed(m * c, per * c.max(1), |p, d| {
-            let first = p * per;
-            let rows = d.len() / c.max(1);
+        let dx = scatter_in_row_ranges(m, c, |range, d| {
             for (ra, rg) in arg.chunks_exact(c.max(1)).zip(g.chunks_exact(c.max(1))) {
                 for (ch, (&j, &gv)) in ra.iter().zip(rg).enumerate() {
-                    // Rows before the range wrap to large offsets; the shadow (u32::MAX) is past
-                    // every range.
-                    let r = (j as usize).wrapping_sub(first);
-                    if r < rows {
+                    if let Some(r) = range.local(j) {
                         d[r * c + ch] += gv;
                     }
                 }
