@@ -4,7 +4,8 @@
 use super::batch::{Level, Table};
 use super::kpconv::Unary;
 use super::ops::gather::{gather_max, gather_rows};
-use super::ops::layout::{cat1, swap_last};
+use super::ops::layout::swap_last;
+use super::ops::linear_cat::{linear_cat, Arrange};
 use super::visual::{BatchNorm, Conv2d, ConvInit};
 use super::Ctx;
 use candle_core::{Result, Tensor};
@@ -17,14 +18,8 @@ pub fn image_rows(x: &Tensor) -> Result<Tensor> {
     swap_last(x, (s, c, h * w), (s * h * w, c))
 }
 
-/// The inverse of [`image_rows`].
-pub fn rows_image(x: &Tensor, s: usize, h: usize, w: usize) -> Result<Tensor> {
-    let c = x.dim(1)?;
-    swap_last(x, (s, h * w, c), (s, c, h, w))
-}
-
 /// Geometric -> visual: gather each pixel's nearest point feature, unary to the image
-/// width, concat with the image feature, 1x1 conv + BN + ReLU.
+/// width, concat with the image feature, 1x1 conv + BN + ReLU (the concatenation left implicit).
 pub struct G2v {
     unary: Unary,
     conv: Conv2d,
@@ -41,11 +36,12 @@ impl G2v {
     }
 
     pub fn forward(&self, feat_p: &Tensor, feat_i: &Tensor, lv: &Level, ctx: &Ctx, tag: &str) -> Result<Tensor> {
-        let (s, _, h, w) = feat_i.dims4()?;
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
-        let cat = cat1(feat_i, &rows_image(&mapped, s, h, w)?)?;
-        let fused = self.conv.forward_bn(&cat, &self.bn, Some(0.0), ctx)?;
+        // The 1x1 conv of [image, mapped], reading the pixel rows as they are.
+        let fused = self.conv.forward_bn_by(&self.bn, Some(0.0), ctx, |w| {
+            linear_cat(feat_i, &mapped, &w.flatten_from(1)?, Arrange::Planes)
+        })?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);
         Ok(fused)
     }
@@ -68,7 +64,7 @@ impl V2g {
         ctx.record(&format!("{tag}.i2p.maxpool"), &pooled);
         let mapped = self.unary.forward(&pooled)?;
         ctx.record(&format!("{tag}.i2p.unary"), &mapped);
-        let fused = self.fuse.forward(&cat1(feat_p, &mapped)?)?;
+        let fused = self.fuse.forward_cat(feat_p, &mapped)?;
         ctx.record(&format!("{tag}.i2p.fused"), &fused);
         Ok(fused)
     }

@@ -5,6 +5,7 @@ use super::batch::{Level, Table};
 use super::ops::act::add_leaky;
 use super::ops::gather::{gather_max, gather_rows, positive_rows, Influences, KpAggregate};
 use super::ops::linear::{linear, Weight};
+use super::ops::linear_cat::{linear_cat, Arrange};
 use super::ops::norm::{channel_bias, div_rows, linear_instance_norm};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Result, Tensor};
@@ -40,7 +41,15 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = linear(x, &self.w, Weight::OutIn)?;
+        self.biased(linear(x, &self.w, Weight::OutIn)?)
+    }
+
+    /// forward of cat1(a, b) (a in rows or planes), without building the concatenation.
+    pub fn forward_cat(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        self.biased(linear_cat(a, b, &self.w, Arrange::Rows)?)
+    }
+
+    fn biased(&self, y: Tensor) -> Result<Tensor> {
         match &self.b {
             Some(b) => channel_bias(&y, b),
             None => Ok(y),
@@ -61,6 +70,11 @@ impl Unary {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         linear_instance_norm(x, &self.lin.w, IN_EPS, self.relu.then_some(LEAKY))
+    }
+
+    /// forward of cat1(a, b) for rows a and b, without building the concatenation.
+    pub fn forward_cat(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        instance_norm(&self.lin.forward_cat(a, b)?, self.relu)
     }
 }
 

@@ -187,7 +187,7 @@ impl PointMbf {
             fi = Some(y);
         }
         if let (Some(g), Some(x), Some(skip)) = (&self.geometric, fp.as_ref(), skip_p1.as_ref()) {
-            let y = g.up0.forward(&cat1(&nearest_upsample(x, &lv[1])?, skip)?)?;
+            let y = g.up0.forward_cat(&nearest_upsample(x, &lv[1])?, skip)?;
             ctx.record("up0.pcd.dec1", &y);
             fp = Some(y);
         }
@@ -199,21 +199,22 @@ impl PointMbf {
                 ctx.record("up1.cnn.up2", &y);
                 let y = v.outconv.forward(&y, ctx)?;
                 ctx.record("up1.cnn.outconv", &y);
-                Some(image_rows(&y)?)
+                Some(y)
             }
             _ => None,
         };
         let pix = match (self.geometric.as_ref().and_then(|g| g.up1.as_ref()), fp.as_ref(), skip_p0.as_ref()) {
             (Some(up1), Some(x), Some(skip)) => {
-                let y = up1.forward(&cat1(&nearest_upsample(x, &lv[0])?, skip)?)?;
+                let y = up1.forward_cat(&nearest_upsample(x, &lv[0])?, skip)?;
                 ctx.record("up1.pcd.dec3", &y);
                 Some(gather_rows(&y, &lv[0].p2i)?)
             }
             _ => None,
         };
+        // The image descriptor stays in planes: the final map reads them as pixel rows.
         let f = match (img, pix, &self.map) {
-            (Some(i), Some(p), Some(map)) => map.forward(&cat1(&i, &p)?)?,
-            (Some(i), _, _) => i,
+            (Some(i), Some(p), Some(map)) => map.forward_cat(&i, &p)?,
+            (Some(i), _, _) => image_rows(&i)?,
             (None, Some(p), _) => p,
             (None, None, _) => candle_core::bail!("no branch produced features"),
         };

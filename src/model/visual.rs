@@ -61,7 +61,10 @@ impl Conv2d {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = super::ops::conv::conv2d(x, &self.w, self.stride, self.pad)?;
+        self.biased(super::ops::conv::conv2d(x, &self.w, self.stride, self.pad)?)
+    }
+
+    fn biased(&self, y: Tensor) -> Result<Tensor> {
         match &self.b {
             Some(b) => channel_bias(&y, b),
             None => Ok(y),
@@ -73,6 +76,18 @@ impl Conv2d {
     /// weights and its shift into the bias, so that the output is passed over once (the bias)
     /// instead of twice or, with a conv bias, three times.
     pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
+        self.forward_bn_by(bn, act, ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
+    }
+
+    /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
+    /// (this layer's, or BN-scaled ones): for a 1x1 conv of a concatenation never built.
+    pub fn forward_bn_by(
+        &self,
+        bn: &BatchNorm,
+        act: Option<f64>,
+        ctx: &Ctx,
+        conv: impl Fn(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         match ctx.bn {
             BnMode::Eval => {
                 let (scale, shift) = bn.eval_affine()?;
@@ -81,9 +96,9 @@ impl Conv2d {
                     Some(b) => ((b * &scale)? + shift)?,
                     None => shift,
                 };
-                with_act(channel_bias(&super::ops::conv::conv2d(x, &w, self.stride, self.pad)?, &shift)?, act)
+                with_act(channel_bias(&conv(&w)?, &shift)?, act)
             }
-            BnMode::Batch => bn.forward(&self.forward(x)?, act, ctx),
+            BnMode::Batch => bn.forward(&self.biased(conv(&self.w)?)?, act, ctx),
         }
     }
 }

@@ -29,17 +29,12 @@ fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize,
     }
     assert!(a.fits(m, k) && b.fits(k, n), "linear: gemm operands out of bounds (m {m}, n {n}, k {k})");
     dst.reserve_exact(m * n);
-    // The pool's threads (as the convolutions), which follow `--jobs`; candle's count reads
-    // /proc and /sys on every call and ignores it. gemm does not split k across threads, so
-    // the bits do not depend on the count.
-    let threads = rayon::current_num_threads();
-    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: a and b fit their slices (asserted above); dst has room for the m x n result
     // (row stride n) and aliases neither operand. Without `acc` gemm writes every element
     // without reading it, as candle's matmul relies on too (alpha 0, read_dst false), so all
     // m n elements are initialised before set_len.
     unsafe {
-        super::gemm_to(dst.as_mut_ptr(), n, false, a, b, (m, n, k), par);
+        super::gemm_to(dst.as_mut_ptr(), n, false, a, b, (m, n, k), super::gemm_par());
         dst.set_len(m * n);
     }
     dst

@@ -33,6 +33,11 @@ pub(crate) trait Kernel2 {
     fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)>;
 }
 
+/// A three-argument kernel; all arguments share one float type.
+pub(crate) trait Kernel3 {
+    fn run<T: Real>(&self, a: (&[T], &Shape), b: (&[T], &Shape), c: (&[T], &Shape)) -> Result<(Vec<T>, Shape)>;
+}
+
 /// A `len`-long output made in parallel: chunk t (`chunk` values, at least 1; the last may
 /// be shorter) is zeroed and handed to f(t, chunk). Zeroing inside the task, instead of a
 /// `vec![0; len]` up front, spreads it over the threads and leaves the chunk in cache for f:
@@ -74,6 +79,16 @@ impl<T> Mat<'_, T> {
     /// Whether a non-empty rows x cols matrix lies inside the slice.
     pub fn fits(&self, rows: usize, cols: usize) -> bool {
         rows > 0 && cols > 0 && (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// gemm's threading for a product on its own: the pool's threads, which follow `--jobs`
+/// (candle's count reads /proc and /sys on every call and ignores it). gemm does not split
+/// k across threads, so the bits do not depend on the count.
+pub(crate) fn gemm_par() -> gemm::Parallelism {
+    match rayon::current_num_threads() {
+        1 => gemm::Parallelism::None,
+        n => gemm::Parallelism::Rayon(n),
     }
 }
 
@@ -145,6 +160,44 @@ pub(crate) fn fwd2<K: Kernel2>(
     }
 }
 
+pub(crate) fn fwd3<K: Kernel3>(k: &K, args: [(&CpuStorage, &Layout); 3]) -> Result<(CpuStorage, Shape)> {
+    let [(s1, l1), (s2, l2), (s3, l3)] = args;
+    match (s1, s2, s3) {
+        (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => k
+            .run(
+                (slice::<f32>(s1, l1)?, l1.shape()),
+                (slice::<f32>(s2, l2)?, l2.shape()),
+                (slice::<f32>(s3, l3)?, l3.shape()),
+            )
+            .map(|(v, sh)| (CpuStorage::F32(v), sh)),
+        (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => k
+            .run(
+                (slice::<f64>(s1, l1)?, l1.shape()),
+                (slice::<f64>(s2, l2)?, l2.shape()),
+                (slice::<f64>(s3, l3)?, l3.shape()),
+            )
+            .map(|(v, sh)| (CpuStorage::F64(v), sh)),
+        _ => bail!("custom op: arguments must all be f32 or all f64, got {:?}", [s1.dtype(), s2.dtype(), s3.dtype()]),
+    }
+}
+
+/// `CustomOp3::cpu_fwd` for a [`Kernel3`]: the trait's signature, written once.
+macro_rules! cpu_fwd3 {
+    () => {
+        fn cpu_fwd(
+            &self,
+            s1: &candle_core::CpuStorage,
+            l1: &candle_core::Layout,
+            s2: &candle_core::CpuStorage,
+            l2: &candle_core::Layout,
+            s3: &candle_core::CpuStorage,
+            l3: &candle_core::Layout,
+        ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+            super::fwd3(self, [(s1, l1), (s2, l2), (s3, l3)])
+        }
+    };
+}
+
 pub mod act;
 pub mod bilinear;
 pub mod conv;
@@ -153,6 +206,7 @@ pub mod gather;
 pub(crate) mod gradcheck;
 pub mod layout;
 pub mod linear;
+pub mod linear_cat;
 pub mod norm;
 
 #[cfg(test)]

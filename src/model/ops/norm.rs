@@ -12,7 +12,7 @@
 
 use super::act::{check_output_mask_slope, leak, leaky_grad};
 use super::linear::{self, Weight};
-use super::{fwd1, fwd2, par_zeroed, slice, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -264,7 +264,7 @@ impl Normalise {
         self.stats[self.stats.len() / 2..].iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect()
     }
 
-    fn run<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T]) -> Result<(Vec<T>, Shape)> {
+    fn apply<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T]) -> Result<(Vec<T>, Shape)> {
         self.d.check(sx, "channel norm")?;
         if w.len() != self.d.c || b.len() != self.d.c {
             bail!("channel norm: weight/bias of {}/{} for {} channels", w.len(), b.len(), self.d.c);
@@ -280,30 +280,18 @@ impl Normalise {
     }
 }
 
+impl Kernel3 for Normalise {
+    fn run<T: Real>(&self, x: (&[T], &Shape), w: (&[T], &Shape), b: (&[T], &Shape)) -> Result<(Vec<T>, Shape)> {
+        self.apply(x.0, x.1, w.0, b.0)
+    }
+}
+
 impl CustomOp3 for Normalise {
     fn name(&self) -> &'static str {
         "channel_norm"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        match (s1, s2, s3) {
-            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => self
-                .run(slice::<f32>(s1, l1)?, l1.shape(), slice(s2, l2)?, slice(s3, l3)?)
-                .map(|(v, sh)| (CpuStorage::F32(v), sh)),
-            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => self
-                .run(slice::<f64>(s1, l1)?, l1.shape(), slice(s2, l2)?, slice(s3, l3)?)
-                .map(|(v, sh)| (CpuStorage::F64(v), sh)),
-            _ => bail!("channel norm: x, weight and bias must all be f32 or all f64"),
-        }
-    }
+    cpu_fwd3!();
 
     /// With xhat = (x - m) inv: dx = w inv (dy - S0 / n) - w inv³ (x - m) S1 / n, where
     /// S0 = sum dy and S1 = sum dy (x - m); dweight = sum_g inv S1, dbias = sum_g S0.
@@ -368,7 +356,7 @@ struct LinearNorm(Normalise);
 impl Kernel1 for LinearNorm {
     fn run<T: Real>(&self, z: &[T], sz: &Shape) -> Result<(Vec<T>, Shape)> {
         let c = self.0.d.c;
-        self.0.run(z, sz, &vec![T::one(); c], &vec![T::zero(); c])
+        self.0.apply(z, sz, &vec![T::one(); c], &vec![T::zero(); c])
     }
 }
 
