@@ -2,8 +2,7 @@
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
 use super::ops::act::{add_leaky, leaky_relu, prelu};
-use super::ops::bilinear::upsample_bilinear2x;
-use super::ops::layout::cat1;
+use super::ops::bilinear::upsample_bilinear2x_cat;
 use super::ops::norm::{batch_norm_train, channel_bias};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
@@ -268,9 +267,9 @@ impl UpBlock {
 
     /// Returns the interpolated map too (a recorded intermediate of the reference).
     pub fn forward(&self, coarse: &Tensor, skip: &Tensor, ctx: &Ctx) -> Result<(Tensor, Tensor)> {
-        let up = upsample_bilinear2x(coarse)?;
-        let y = self.conv.forward_bn(&cat1(&up, skip)?, &self.bn, None, ctx)?;
-        Ok((prelu(&y, &self.slope)?, up))
+        let cat = upsample_bilinear2x_cat(coarse, skip)?;
+        let y = self.conv.forward_bn(&cat, &self.bn, None, ctx)?;
+        Ok((prelu(&y, &self.slope)?, cat.narrow(1, 0, coarse.dim(1)?)?))
     }
 }
 

@@ -118,10 +118,7 @@ impl CustomOp2 for Cat1 {
     fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (ca, cb) = (a.dim(1)?, b.dim(1)?);
         let g = g.contiguous()?;
-        Ok((
-            Some(g.apply_op1_no_bwd(&Part { from: 0, len: ca })?),
-            Some(g.apply_op1_no_bwd(&Part { from: ca, len: cb })?),
-        ))
+        Ok((Some(channel_part(&g, 0, ca)?), Some(channel_part(&g, ca, cb)?)))
     }
 }
 
@@ -155,6 +152,11 @@ impl CustomOp1 for Part {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd1(self, s, l)
     }
+}
+
+/// Channels from..from + len of x [A, C, ...] (contiguous), without a gradient.
+pub(super) fn channel_part(x: &Tensor, from: usize, len: usize) -> Result<Tensor> {
+    x.apply_op1_no_bwd(&Part { from, len })
 }
 
 /// `Tensor::cat(&[a, b], 1)` for tensors of rank >= 2, its copies and its backward's in parallel.
