@@ -2,11 +2,10 @@
 //! instance norm, ResNet bottlenecks, strided blocks and nearest up-sampling.
 
 use super::batch::{Level, Table};
-use super::ops::act::add_leaky;
 use super::ops::gather::{gather_max, gather_rows, positive_rows, Influences, KpAggregate};
 use super::ops::linear::{linear, Weight};
 use super::ops::linear_cat::{linear_cat, Arrange};
-use super::ops::norm::{channel_bias, div_rows, linear_instance_norm};
+use super::ops::norm::{channel_bias, div_rows, linear_instance_norm, linear_instance_norm_add};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -70,6 +69,11 @@ impl Unary {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         linear_instance_norm(x, &self.lin.w, IN_EPS, self.relu.then_some(LEAKY))
+    }
+
+    /// leaky(forward(x) + r) for a unary without activation: a ResNet block's join, in one pass.
+    pub fn forward_add(&self, x: &Tensor, r: &Tensor) -> Result<Tensor> {
+        linear_instance_norm_add(x, &self.lin.w, r, IN_EPS, Some(LEAKY))
     }
 
     /// forward of cat1(a, b) for rows a and b, without building the concatenation.
@@ -243,12 +247,11 @@ impl Resnetb {
             (true, None) => candle_core::bail!("strided block needs the next level"),
             (false, _) => (self.conv.forward(&y, &lv.points, &lv.points, &lv.conv)?, x.clone()),
         };
-        let y = self.unary2.forward(&instance_norm(&y, true)?)?;
         let short = match &self.shortcut {
             Some(u) => u.forward(&short)?,
             None => short,
         };
-        add_leaky(&y, &short, LEAKY)
+        self.unary2.forward_add(&instance_norm(&y, true)?, &short)
     }
 }
 

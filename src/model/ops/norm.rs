@@ -265,18 +265,26 @@ impl Normalise {
     }
 
     fn apply<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T]) -> Result<(Vec<T>, Shape)> {
+        self.apply_add(x, sx, w, b, None)
+    }
+
+    /// The norm of x, plus the residual r (x's shape) when given, then the activation.
+    fn apply_add<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T], r: Option<&[T]>) -> Result<(Vec<T>, Shape)> {
         self.d.check(sx, "channel norm")?;
         if w.len() != self.d.c || b.len() != self.d.c {
             bail!("channel norm: weight/bias of {}/{} for {} channels", w.len(), b.len(), self.d.c);
+        }
+        if r.is_some_and(|r| r.len() != x.len()) {
+            bail!("channel norm: a residual of {} values for {:?}", r.map_or(0, |r| r.len()), sx.dims());
         }
         let (mean, inv) = (self.mean(), self.inv_std());
         let k: Vec<[f64; 3]> = (0..self.d.g * self.d.c)
             .map(|gc| {
                 let scale = WithDType::to_f64(w[gc % self.d.c]) * inv[gc];
-                [scale, 0.0, WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
+                [scale, r.map_or(0.0, |_| 1.0), WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
             })
             .collect();
-        Ok((channel_affine(self.d, x, x, &k, self.act), sx.clone()))
+        Ok((channel_affine(self.d, x, r.unwrap_or(x), &k, self.act), sx.clone()))
     }
 }
 
@@ -322,11 +330,21 @@ impl Normalise {
     /// dx of [`Normalise::bwd`] at input x and weight values wv (output y, output gradient
     /// dy), with the sums [S0 per (g, c), then S1 per (g, c)] it was made from.
     fn input_grad(&self, x: &Tensor, wv: &[f64], y: &Tensor, dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
+        self.input_grad_masked(x, wv, &self.masked(y, dy)?)
+    }
+
+    /// dy through the activation (of output y): the gradient of what was normalised (plus
+    /// the residual).
+    fn masked(&self, y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+        match self.act {
+            Some(s) => leaky_grad(dy, y, s),
+            None => dy.contiguous(),
+        }
+    }
+
+    /// [`Normalise::input_grad`] from the gradient [`Normalise::masked`] gives.
+    fn input_grad_masked(&self, x: &Tensor, wv: &[f64], dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
         let d = self.d;
-        let dy = match self.act {
-            Some(s) => leaky_grad(dy, y, s)?,
-            None => dy.contiguous()?,
-        };
         let mean = Arc::new(self.mean().to_vec());
         let sums: Vec<f64> = dy
             .apply_op2_no_bwd(x, &GradSums { d, mean: mean.clone() })?
@@ -350,13 +368,24 @@ impl Normalise {
 /// The unary block of the geometric branch as one node on (x, w, z = x w^T): the instance
 /// norm of z over its rows and the optional leaky ReLU, with the backward of both and of the
 /// product. z is an input without a graph of its own, held for the norm's backward as the
-/// separate ops held it.
-struct LinearNorm(Normalise);
+/// separate ops held it. With a residual r the node is on (x, w, r), z held in the op, and
+/// the activation applies to norm(z) + r: a ResNet block's join in the same pass.
+struct LinearNorm {
+    norm: Normalise,
+    residual_of: Option<Tensor>,
+}
 
 impl Kernel1 for LinearNorm {
     fn run<T: Real>(&self, z: &[T], sz: &Shape) -> Result<(Vec<T>, Shape)> {
-        let c = self.0.d.c;
-        self.0.apply(z, sz, &vec![T::one(); c], &vec![T::zero(); c])
+        let c = self.norm.d.c;
+        self.norm.apply(z, sz, &vec![T::one(); c], &vec![T::zero(); c])
+    }
+}
+
+impl Kernel2 for LinearNorm {
+    fn run<T: Real>(&self, z: &[T], sz: &Shape, r: &[T], _sr: &Shape) -> Result<(Vec<T>, Shape)> {
+        let c = self.norm.d.c;
+        self.norm.apply_add(z, sz, &vec![T::one(); c], &vec![T::zero(); c], Some(r))
     }
 }
 
@@ -374,31 +403,54 @@ impl CustomOp3 for LinearNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fwd1(self, s3, l3)
+        let Some(z) = &self.residual_of else { return fwd1(self, s3, l3) };
+        let (storage, lz) = z.storage_and_layout();
+        match &*storage {
+            candle_core::Storage::Cpu(sz) => fwd2(self, sz, lz, s3, l3),
+            _ => bail!("linear instance norm: CPU tensors only"),
+        }
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         w: &Tensor,
-        z: &Tensor,
+        third: &Tensor,
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dz, _) = self.0.input_grad(z, &vec![1.0; self.0.d.c], y, dy)?;
+        let z = self.residual_of.as_ref().unwrap_or(third);
+        let g = self.norm.masked(y, dy)?;
+        let (dz, _) = self.norm.input_grad_masked(z, &vec![1.0; self.norm.d.c], &g)?;
         let (dx, dw) = linear::grads(x, w, &dz, Weight::OutIn)?;
-        Ok((Some(dx), Some(dw), None))
+        Ok((Some(dx), Some(dw), self.residual_of.is_some().then_some(g)))
     }
 }
 
 /// Linear without bias (w [O, C]), then the instance norm of [`instance_norm_rows`] and, with
 /// `act`, its leaky ReLU: bit for bit the three ops, as one node.
 pub fn linear_instance_norm(x: &Tensor, w: &Tensor, eps: f64, act: Option<f64>) -> Result<Tensor> {
+    let (x, w, z, norm) = linear_norm(x, w, eps, act)?;
+    x.apply_op3(&w, &z, LinearNorm { norm, residual_of: None })
+}
+
+/// [`linear_instance_norm`] with the residual r added before the activation:
+/// act(norm(x w^T) + r), as one node and one pass over the output.
+pub fn linear_instance_norm_add(x: &Tensor, w: &Tensor, r: &Tensor, eps: f64, act: Option<f64>) -> Result<Tensor> {
+    let (x, w, z, norm) = linear_norm(x, w, eps, act)?;
+    if r.dims() != z.dims() {
+        bail!("linear instance norm: a residual of {:?} for an output of {:?}", r.dims(), z.dims());
+    }
+    x.apply_op3(&w, &r.contiguous()?, LinearNorm { norm, residual_of: Some(z) })
+}
+
+/// Contiguous x and w, z = x w^T, and the norm op of z.
+fn linear_norm(x: &Tensor, w: &Tensor, eps: f64, act: Option<f64>) -> Result<(Tensor, Tensor, Tensor, Normalise)> {
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     let z = linear::product(&x, &w, Weight::OutIn)?;
     let (n, c) = z.dims2()?;
-    let (op, _) = Normalise::of(&z, Dims { g: 1, o: n, c, i: 1 }, eps, act, "linear instance norm")?;
-    x.apply_op3(&w, &z, LinearNorm(op))
+    let (norm, _) = Normalise::of(&z, Dims { g: 1, o: n, c, i: 1 }, eps, act, "linear instance norm")?;
+    Ok((x, w, z, norm))
 }
 
 impl Normalise {
@@ -718,6 +770,29 @@ mod tests {
         let (x, w) = (uniform(&[30, 4], -1.0, 2.0, 172), uniform(&[3, 4], -1.0, 1.0, 173));
         check(&[x, w], |t| linear_instance_norm(&t[0], &t[1], 1e-5, Some(0.1)), 30, 1e-6);
         assert!(linear_instance_norm(&inputs[0], &inputs[1], 1e-5, Some(-0.1)).is_err());
+    }
+
+    /// With a residual, the join equals the unary block then add_leaky up to rounding (the
+    /// residual is added before the norm's shift), gradients of x, w and r included, and
+    /// matches finite differences; a residual of another shape is refused.
+    #[test]
+    fn linear_instance_norm_add_equals_the_block_then_the_join() {
+        use crate::model::ops::act::add_leaky;
+        let n = 3 * TASK_ELEMS / 48 + 7;
+        let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+        let x = f32(uniform(&[n, 24], -1.0, 1.0, 174));
+        let (w, r) = (f32(uniform(&[48, 24], -0.5, 0.5, 175)), f32(uniform(&[n, 48], -2.0, 2.0, 176)));
+        let inputs = [x, w, r];
+        let fused = vjp(&inputs, |t| linear_instance_norm_add(&t[0], &t[1], &t[2], 1e-5, Some(0.1)));
+        let apart = vjp(&inputs, |t| add_leaky(&linear_instance_norm(&t[0], &t[1], 1e-5, None)?, &t[2], 0.1));
+        for (k, e) in rel(&fused, &apart).iter().enumerate() {
+            assert!(*e < 1e-5, "tensor {k} off by {e:e}");
+        }
+        let (x, w, r) =
+            (uniform(&[30, 4], -1.0, 2.0, 177), uniform(&[3, 4], -1.0, 1.0, 178), uniform(&[30, 3], -1.0, 1.0, 179));
+        check(&[x, w, r], |t| linear_instance_norm_add(&t[0], &t[1], &t[2], 1e-5, Some(0.1)), 30, 1e-6);
+        let short = inputs[2].narrow(1, 0, 47).unwrap();
+        assert!(linear_instance_norm_add(&inputs[0], &inputs[1], &short, 1e-5, Some(0.1)).is_err());
     }
 
     /// Values and the input's gradient are broadcast_add's bits, across parallel tasks, for
