@@ -3,7 +3,7 @@
 
 use super::ops::act::{add_leaky, leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x_cat;
-use super::ops::norm::{batch_norm_train, channel_bias};
+use super::ops::norm::{batch_norm_train, channel_bias, channel_bias_act};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -75,15 +75,23 @@ impl Conv2d {
     /// weights and its shift into the bias, so that the output is passed over once (the bias)
     /// instead of twice or, with a conv bias, three times.
     pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_bn_by(bn, act, ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
+        self.forward_bn_by(bn, act, None, ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
+    }
+
+    /// act(bn(conv x) + r): a ResNet block's join (with running statistics in the same pass
+    /// as the folded norm's shift).
+    pub fn forward_bn_add(&self, x: &Tensor, bn: &BatchNorm, r: &Tensor, act: f64, ctx: &Ctx) -> Result<Tensor> {
+        self.forward_bn_by(bn, Some(act), Some(r), ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
     }
 
     /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
-    /// (this layer's, or BN-scaled ones): for a 1x1 conv of a concatenation never built.
+    /// (this layer's, or BN-scaled ones: for a 1x1 conv of a concatenation never built), and
+    /// the residual r, when given, added before the activation.
     pub fn forward_bn_by(
         &self,
         bn: &BatchNorm,
         act: Option<f64>,
+        r: Option<&Tensor>,
         ctx: &Ctx,
         conv: impl Fn(&Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
@@ -95,9 +103,16 @@ impl Conv2d {
                     Some(b) => ((b * &scale)? + shift)?,
                     None => shift,
                 };
-                with_act(channel_bias(&conv(&w)?, &shift)?, act)
+                channel_bias_act(&conv(&w)?, &shift, r, act)
             }
-            BnMode::Batch => bn.forward(&self.biased(conv(&self.w)?)?, act, ctx),
+            BnMode::Batch => {
+                let y = self.biased(conv(&self.w)?)?;
+                match (r, act) {
+                    (None, _) => bn.forward(&y, act, ctx),
+                    (Some(r), Some(s)) => add_leaky(&bn.forward(&y, None, ctx)?, r, s),
+                    (Some(r), None) => bn.forward(&y, None, ctx)? + r,
+                }
+            }
         }
     }
 }
@@ -226,12 +241,11 @@ impl BasicBlock {
 
     pub fn forward(&self, x: &Tensor, ctx: &Ctx) -> Result<Tensor> {
         let y = self.conv1.forward_bn(x, &self.bn1, Some(0.0), ctx)?;
-        let y = self.conv2.forward_bn(&y, &self.bn2, None, ctx)?;
         let short = match &self.downsample {
             Some((conv, bn)) => conv.forward_bn(x, bn, None, ctx)?,
             None => x.clone(),
         };
-        add_leaky(&y, &short, 0.0)
+        self.conv2.forward_bn_add(&y, &self.bn2, &short, 0.0, ctx)
     }
 }
 

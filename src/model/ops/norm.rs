@@ -502,28 +502,70 @@ pub fn batch_norm_train(
     Ok((y, stats.get(0)?, stats.get(1)?))
 }
 
-/// x + b[c] for a bias b [C] on conv outputs [S, C, H, W] or rows [N, C]: the bits of candle's
-/// broadcast_add, in parallel tasks. Its backward passes dy on and sums db over all but the
-/// channel dim in f64, in parallel (candle's broadcast backward summed over the non-last dims
-/// on one thread).
-struct ChannelBias(Dims);
+/// x + b[c] for a bias b [C] on conv outputs [S, C, H, W] or rows [N, C], then with a
+/// residual r (x's shape) + r, then with `act` a leaky ReLU of that slope: the bits of
+/// candle's broadcast_add (and of the separate add and activation), in parallel tasks. Its
+/// backward passes the masked dy on and sums db over all but the channel dim in f64, in
+/// parallel (candle's broadcast backward summed over the non-last dims on one thread).
+#[derive(Clone, Copy)]
+struct ChannelBias {
+    d: Dims,
+    act: Option<f64>,
+}
 
-impl Kernel2 for ChannelBias {
-    fn run<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], _sb: &Shape) -> Result<(Vec<T>, Shape)> {
-        let d = self.0;
+impl ChannelBias {
+    fn apply<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], r: Option<&[T]>) -> Result<(Vec<T>, Shape)> {
+        let d = self.d;
         d.check(sx, "channel bias")?;
+        if r.is_some_and(|r| r.len() != x.len()) {
+            bail!("channel bias: a residual of {} values for {:?}", r.map_or(0, |r| r.len()), sx.dims());
+        }
+        let act = self.act.map(T::from_f64);
         let (slab, per) = (d.c * d.i, d.slabs());
         let out = par_zeroed(d.len(), slab * per, |task, ot| {
-            let xt = &x[task * slab * per..][..ot.len()];
-            for (os, xs) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)) {
+            let at = task * slab * per;
+            let xt = &x[at..][..ot.len()];
+            for (j, (os, xs)) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)).enumerate() {
                 for ((op, xp), &bc) in os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b) {
                     for (o, &v) in op.iter_mut().zip(xp) {
                         *o = v + bc;
                     }
                 }
+                if let Some(r) = r {
+                    for (o, &v) in os.iter_mut().zip(&r[at + j * slab..][..slab]) {
+                        *o = *o + v;
+                    }
+                }
+                if let Some(s) = act {
+                    for o in os.iter_mut() {
+                        *o = leak(*o, *o, s);
+                    }
+                }
             }
         });
         Ok((out, sx.clone()))
+    }
+
+    /// dy through the activation, then db.
+    fn grads(&self, b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor)> {
+        let g = match self.act {
+            Some(s) => leaky_grad(dy, y, s)?,
+            None => dy.contiguous()?,
+        };
+        let db = g.apply_op1_no_bwd(&ChannelSum(self.d))?.to_dtype(b.dtype())?;
+        Ok((g, db))
+    }
+}
+
+impl Kernel2 for ChannelBias {
+    fn run<T: Real>(&self, x: &[T], sx: &Shape, b: &[T], _sb: &Shape) -> Result<(Vec<T>, Shape)> {
+        self.apply(x, sx, b, None)
+    }
+}
+
+impl Kernel3 for ChannelBias {
+    fn run<T: Real>(&self, x: (&[T], &Shape), b: (&[T], &Shape), r: (&[T], &Shape)) -> Result<(Vec<T>, Shape)> {
+        self.apply(x.0, x.1, b.0, Some(r.0))
     }
 }
 
@@ -534,10 +576,29 @@ impl candle_core::CustomOp2 for ChannelBias {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd2(self, s1, l1, s2, l2)
     }
-    fn bwd(&self, _x: &Tensor, b: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dy = dy.contiguous()?;
-        let db = dy.apply_op1_no_bwd(&ChannelSum(self.0))?.to_dtype(b.dtype())?;
-        Ok((Some(dy), Some(db)))
+    fn bwd(&self, _x: &Tensor, b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (g, db) = self.grads(b, y, dy)?;
+        Ok((Some(g), Some(db)))
+    }
+}
+
+impl CustomOp3 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "channel_bias_add"
+    }
+
+    cpu_fwd3!();
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        _r: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (g, db) = self.grads(b, y, dy)?;
+        Ok((Some(g.clone()), Some(db), Some(g)))
     }
 }
 
@@ -563,6 +624,13 @@ impl candle_core::CustomOp1 for ChannelSum {
 
 /// x + b per channel, x [S, C, H, W] or [N, C], b [C].
 pub fn channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    channel_bias_act(x, b, None, None)
+}
+
+/// act(x + b per channel (+ r)), x [S, C, H, W] or [N, C], b [C], r x's shape: bit for bit
+/// the bias, the residual add and the leaky ReLU of slope `act` (>= 0) as separate ops, in one
+/// pass and one node.
+pub fn channel_bias_act(x: &Tensor, b: &Tensor, r: Option<&Tensor>, act: Option<f64>) -> Result<Tensor> {
     let d = match x.dims() {
         &[n, c] => Dims { g: 1, o: n, c, i: 1 },
         &[s, c, h, w] => Dims { g: 1, o: s, c, i: h * w },
@@ -571,7 +639,16 @@ pub fn channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
     if b.dims() != [d.c] {
         bail!("channel bias: bias {:?} for {} channels", b.dims(), d.c);
     }
-    x.contiguous()?.apply_op2(&b.contiguous()?, ChannelBias(d))
+    if let Some(s) = act {
+        check_output_mask_slope("channel bias", s)?;
+    }
+    let op = ChannelBias { d, act };
+    let (x, b) = (x.contiguous()?, b.contiguous()?);
+    match r {
+        Some(r) if r.dims() != x.dims() => bail!("channel bias: a residual of {:?} for {:?}", r.dims(), x.dims()),
+        Some(r) => x.apply_op3(&b, &r.contiguous()?, op),
+        None => x.apply_op2(&b, op),
+    }
 }
 
 /// x [N, C] with row n divided by d[n] (KPConv's normalisation by its neighbour counts): the
@@ -823,6 +900,36 @@ mod tests {
         let x = uniform(&[4, 3], -1.0, 1.0, 187);
         assert!(channel_bias(&x, &uniform(&[4], -1.0, 1.0, 188)).is_err());
         assert!(channel_bias(&uniform(&[4, 3, 2], -1.0, 1.0, 189), &uniform(&[3], -1.0, 1.0, 190)).is_err());
+    }
+
+    /// With a residual and an activation, the one pass gives the bits of the bias, then the
+    /// add and the leaky ReLU (add_leaky), or the bias and then leaky_relu, in value and in
+    /// the gradients of x and r, across parallel tasks; finite differences for the bias too.
+    #[test]
+    fn channel_bias_act_equals_the_separate_ops_bit_for_bit() {
+        use crate::model::ops::act::{add_leaky, leaky_relu};
+        let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+        let (x, r) = (f32(uniform(&[8, 5, 40, 40], -1.0, 1.0, 191)), f32(uniform(&[8, 5, 40, 40], -1.0, 1.0, 192)));
+        let b = f32(uniform(&[5], -1.0, 1.0, 193));
+        for slope in [0.0, 0.1] {
+            let inputs = [x.clone(), b.clone(), r.clone()];
+            let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], Some(&t[2]), Some(slope)));
+            let apart = vjp(&inputs, |t| add_leaky(&channel_bias(&t[0], &t[1])?, &t[2], slope));
+            assert_eq!(bits(&ours), bits(&apart), "residual, slope {slope}");
+            let inputs = [x.clone(), b.clone()];
+            let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], None, Some(slope)));
+            let apart = vjp(&inputs, |t| leaky_relu(&channel_bias(&t[0], &t[1])?, slope));
+            assert_eq!(bits(&ours), bits(&apart), "no residual, slope {slope}");
+        }
+        let small = |seed| uniform(&[2, 3, 4, 5], -1.0, 1.0, seed);
+        check(
+            &[small(194), uniform(&[3], -1.0, 1.0, 195), small(196)],
+            |t| channel_bias_act(&t[0], &t[1], Some(&t[2]), Some(0.1)),
+            30,
+            1e-6,
+        );
+        assert!(channel_bias_act(&x, &b, Some(&x.narrow(1, 0, 4).unwrap()), None).is_err());
+        assert!(channel_bias_act(&x, &b, None, Some(-0.5)).is_err());
     }
 
     /// The bits of broadcast_div, value and gradient, across parallel tasks; and its shapes.
