@@ -73,6 +73,7 @@ impl Unary {
 
     /// leaky(forward(x) + r) for a unary without activation: a ResNet block's join, in one pass.
     pub fn forward_add(&self, x: &Tensor, r: &Tensor) -> Result<Tensor> {
+        debug_assert!(!self.relu, "the join's activation replaces the unary's own");
         linear_instance_norm_add(x, &self.lin.w, r, IN_EPS, Some(LEAKY))
     }
 

@@ -110,7 +110,7 @@ impl Conv2d {
                 match (r, act) {
                     (None, _) => bn.forward(&y, act, ctx),
                     (Some(r), Some(s)) => add_leaky(&bn.forward(&y, None, ctx)?, r, s),
-                    (Some(r), None) => bn.forward(&y, None, ctx)? + r,
+                    (Some(_), None) => candle_core::bail!("a residual join needs its activation"),
                 }
             }
         }

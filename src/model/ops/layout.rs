@@ -122,7 +122,8 @@ impl CustomOp2 for Cat1 {
     }
 }
 
-/// Channels from..from + len of [A, C, ...] (contiguous): the backward of [`Cat1`].
+/// Channels from..from + len of [A, C, ...] (contiguous): the backward of [`Cat1`] and of the
+/// skip part of the bilinear up-sampling's concatenation.
 struct Part {
     from: usize,
     len: usize,

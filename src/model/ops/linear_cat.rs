@@ -53,12 +53,12 @@ impl Parts {
         };
         let p = hw.0 * hw.1;
         let width = |t: &Tensor, arr: Arrange| -> Result<usize> {
-            let (n, c) = match arr {
-                Arrange::Rows => (t.dim(0)?, t.dim(1)?),
-                Arrange::Planes => (t.dim(0)? * t.dim(2)? * t.dim(3)?, t.dim(1)?),
+            let (fits, c) = match arr {
+                Arrange::Rows => (t.dim(0)? == s * p, t.dim(1)?),
+                Arrange::Planes => (t.dim(0)? == s && (t.dim(2)?, t.dim(3)?) == hw, t.dim(1)?),
             };
-            if n != s * p || c == 0 {
-                bail!("linear_cat: operand {:?} does not hold {s} x {p} positions of > 0 channels", t.dims());
+            if !fits || c == 0 {
+                bail!("linear_cat: operand {:?} does not hold {s} x {hw:?} positions of > 0 channels", t.dims());
             }
             Ok(c)
         };
@@ -66,6 +66,9 @@ impl Parts {
         let (o, ci) = w.dims2()?;
         if ci != ca + cb {
             bail!("linear_cat: a weight of {ci} inputs for {ca} + {cb} channels");
+        }
+        if s * p == 0 || o == 0 {
+            bail!("linear_cat: an empty product ({s} x {p} positions, {o} outputs)");
         }
         Ok(Parts { s, p, hw, ca, cb, o, arr: [aa, ab, out] })
     }
@@ -192,11 +195,12 @@ impl LinearCat {
         let mut dw: Vec<T> = Vec::with_capacity(q.o * (q.ca + q.cb));
         for (i, x) in [a, b].into_iter().enumerate() {
             for s in 0..q.s {
-                // SAFETY: part i's columns of dw lie in the capacity (row stride Ca + Cb);
-                // slot 0 writes each of them, later slots add.
+                let (dys, xs) = (q.slot(dy, q.arr[2], q.o, s).t(), q.slot(x, q.arr[i], q.width(i), s));
+                assert!(dys.fits(q.o, q.p) && xs.fits(q.p, q.width(i)), "linear_cat: weight gradient out of bounds");
+                // SAFETY: part i's columns of dw lie in the capacity (row stride Ca + Cb), the
+                // operands fit (asserted); slot 0 writes each of them, later slots add.
                 unsafe {
                     let dst = dw.as_mut_ptr().add(if i == 0 { 0 } else { q.ca });
-                    let (dys, xs) = (q.slot(dy, q.arr[2], q.o, s).t(), q.slot(x, q.arr[i], q.width(i), s));
                     super::gemm_to(dst, q.ca + q.cb, s > 0, dys, xs, (q.o, q.width(i), q.p), super::gemm_par());
                 }
             }
@@ -311,6 +315,8 @@ mod tests {
         for (a_planes, b_planes, out) in [
             (false, false, Arrange::Rows),
             (true, false, Arrange::Rows),
+            (false, true, Arrange::Rows),
+            (true, false, Arrange::Planes),
             (false, true, Arrange::Planes),
             (true, true, Arrange::Planes),
             (true, true, Arrange::Rows),
@@ -351,6 +357,9 @@ mod tests {
         assert!(linear_cat(&a, &b, &z(&[5, 7]), Arrange::Planes).is_err(), "planes out from rows");
         assert!(linear_cat(&z(&[1, 3, 2, 3]), &b, &z(&[5, 7]), Arrange::Planes).is_ok());
         assert!(linear_cat(&z(&[1, 3, 2, 2]), &b, &z(&[5, 7]), Arrange::Planes).is_err(), "positions");
+        let planes = z(&[2, 3, 4, 4]);
+        assert!(linear_cat(&planes, &z(&[1, 4, 8, 4]), &z(&[5, 7]), Arrange::Planes).is_err(), "plane shapes");
+        assert!(linear_cat(&planes, &z(&[32, 4]), &z(&[0, 7]), Arrange::Planes).is_err(), "no outputs");
         assert!(linear_cat(&a, &z(&[6, 0]), &z(&[5, 3]), Arrange::Rows).is_err(), "an empty part");
     }
 }
