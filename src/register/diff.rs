@@ -90,23 +90,38 @@ impl MatchPlan {
 /// to a few f32 ulps, not bitwise.
 pub fn ratio_weights_t(f0: &Tensor, f1: &Tensor, m: &MatchPlan) -> Result<Tensor> {
     let (n0, n1) = (f0.dim(0)?, f1.dim(0)?);
-    let dev = f0.device();
-    let lens = [m.query_view.len(), m.nn1.len(), m.nn2.len(), m.valid.len()];
-    if lens.iter().any(|&l| l != m.len()) {
-        bail!("ratio weights: match plan fields of lengths {} and {lens:?}", m.len());
-    }
-    // Rows of cat(f0, f1): a query's neighbours lie in the other view.
-    let (mut qi, mut a, mut b) = (vec![], vec![], vec![]);
-    for s in 0..m.len() {
-        let (qoff, noff, nq, nn) = if m.query_view[s] == 0 { (0, n0, n0, n1) } else { (n0, 0, n1, n0) };
-        if m.query[s] as usize >= nq || m.nn1[s] as usize >= nn || m.nn2[s] as usize >= nn {
-            bail!("ratio weights: match {s} indexes beyond its views ({n0} / {n1} rows)");
+    ratio_weights_rows(&Tensor::cat(&[f0, f1], 0)?, &[(m, [(0, n0), (n0, n1)])])
+}
+
+/// [`ratio_weights_t`] of several plans at once, their weights concatenated in plan order:
+/// plan i's view v is the `views[i][v].1` rows of `all` [R, D] from row `views[i][v].0`. One
+/// gather per role for all of them, so that the backward makes one gradient of `all`
+/// instead of a narrow and a concatenation per pair, each of the batch's full size.
+pub fn ratio_weights_rows(all: &Tensor, plans: &[(&MatchPlan, [(usize, usize); 2])]) -> Result<Tensor> {
+    let dev = all.device();
+    let rows = all.dim(0)?;
+    // Rows of `all`: a query's neighbours lie in the other view.
+    let (mut qi, mut a, mut b, mut valid) = (vec![], vec![], vec![], vec![]);
+    for &(m, views) in plans {
+        let lens = [m.query_view.len(), m.nn1.len(), m.nn2.len(), m.valid.len()];
+        if lens.iter().any(|&l| l != m.len()) {
+            bail!("ratio weights: match plan fields of lengths {} and {lens:?}", m.len());
         }
-        qi.push((qoff + m.query[s] as usize) as u32);
-        a.push((noff + m.nn1[s] as usize) as u32);
-        b.push((noff + m.nn2[s] as usize) as u32);
+        if views.iter().any(|&(off, n)| off + n > rows) {
+            bail!("ratio weights: views {views:?} beyond the {rows} rows");
+        }
+        for s in 0..m.len() {
+            let q = (m.query_view[s] != 0) as usize;
+            let ((qoff, nq), (noff, nn)) = (views[q], views[1 - q]);
+            if m.query[s] as usize >= nq || m.nn1[s] as usize >= nn || m.nn2[s] as usize >= nn {
+                bail!("ratio weights: match {s} indexes beyond its views ({} / {} rows)", views[0].1, views[1].1);
+            }
+            qi.push((qoff + m.query[s] as usize) as u32);
+            a.push((noff + m.nn1[s] as usize) as u32);
+            b.push((noff + m.nn2[s] as usize) as u32);
+        }
+        valid.extend(m.valid.iter().map(|&v| v as u8 as f32));
     }
-    let all = Tensor::cat(&[f0, f1], 0)?;
     // Normalising only the gathered rows is the same per-row map. max(‖f‖, 1e-9) is taken as
     // sqrt(max(‖f‖², 1e-18)) so that a zero row gets gradient 0 (as torch's clamp) instead of 0/0.
     let unit = |ids: Vec<u32>| -> Result<Tensor> {
@@ -120,8 +135,8 @@ pub fn ratio_weights_t(f0: &Tensor, f1: &Tensor, m: &MatchPlan) -> Result<Tensor
         cos.affine(-1.0, 1.0)?.maximum(1e-9)
     };
     let (c1, c2) = (one_minus_cos(unit(a)?)?, one_minus_cos(unit(b)?)?);
-    let valid: Vec<f32> = m.valid.iter().map(|&v| v as u8 as f32).collect();
-    let valid = Tensor::from_vec(valid, m.len(), dev)?.to_dtype(f0.dtype())?;
+    let n = valid.len();
+    let valid = Tensor::from_vec(valid, n, dev)?.to_dtype(all.dtype())?;
     (c1 / c2)?.affine(-1.0, 1.0)? * valid
 }
 
@@ -372,6 +387,32 @@ mod tests {
             Tensor::from_vec(x, (24, 8), &Device::Cpu).unwrap()
         };
         check(&[scale(&f0), scale(&f1)], |t| ratio_weights_t(&t[0], &t[1], &plan), 60, 1e-5);
+    }
+
+    /// Two plans on the rows of one tensor (views in another order than the pairs') give
+    /// each plan's own weights in plan order, to the bit, and the same gradients.
+    #[test]
+    fn batched_ratio_weights_equal_the_per_pair_ones() {
+        use crate::model::ops::conv::tests::vjp;
+        let (f0, f1, v0, v1) = descriptors(8);
+        let (_, p) = MatchPlan::search(&f0, &f1, 8, &v0, &v1, 6).unwrap();
+        let (_, q) = MatchPlan::search(&f1, &f0, 8, &v1, &v0, 5).unwrap();
+        let t = |f: &[f32]| Tensor::from_vec(f.to_vec(), (24, 8), &Device::Cpu).unwrap();
+        // Rows: [f1; f0; f1] — pair p is (rows 24.., rows 0..), pair q (rows 48.., rows 24..).
+        let all = Tensor::cat(&[t(&f1), t(&f0), t(&f1)], 0).unwrap();
+        let batched = vjp(&[all.clone()], |a| {
+            ratio_weights_rows(&a[0], &[(&p, [(24, 24), (0, 24)]), (&q, [(48, 24), (24, 24)])])
+        });
+        let apart = vjp(&[all], |a| {
+            let v = |r: usize| a[0].narrow(0, r, 24);
+            Tensor::cat(&[ratio_weights_t(&v(24)?, &v(0)?, &p)?, ratio_weights_t(&v(48)?, &v(24)?, &q)?], 0)
+        });
+        assert_eq!(batched[0].dims(), &[p.len() + q.len()]);
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(flat(&batched[0]), flat(&apart[0]));
+        let g = flat(&(&batched[1] - &apart[1]).unwrap().abs().unwrap());
+        assert!(g.iter().all(|&d| d < 1e-6), "gradients differ by {:?}", g.iter().cloned().fold(0f32, f32::max));
+        assert!(ratio_weights_rows(&t(&f0), &[(&p, [(0, 24), (10, 24)])]).is_err(), "views beyond the rows");
     }
 
     #[test]

@@ -15,6 +15,8 @@ use crate::model::{BnMode, Ctx, NetConfig};
 use crate::pairs::{self, PairRecord};
 use crate::prep::frame::PreparedFrame;
 use crate::prep::reader::ShardStore;
+use crate::register::diff::ratio_weights_rows;
+use crate::register::Matches;
 use crate::rng::Rng;
 use adam::{Adam, AdamConfig};
 use candle_core::{DType, Tensor};
@@ -22,7 +24,7 @@ use checkpoint::TrainState;
 use log::MetricRow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use step::{pair_loss, seeded_subsets, LossConfig, Terms};
+use step::{match_views, seeded_subsets, weighted_loss, LossConfig, Terms};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -162,13 +164,16 @@ pub fn batch_loss(
     let batch = NetBatch::from_frames(&slots)?;
     let f = net.forward(&batch, ctx).map_err(|e| candle(e, "network"))?;
     let n = v0.len();
+    let (matched, weights) = match_all(&f, v0, v1, cfg).map_err(|e| candle(e, "matches"))?;
     let mut total: Option<Tensor> = None;
     let mut terms = Terms::default();
-    for b in 0..n {
+    let mut start = 0;
+    for (b, m) in matched.iter().enumerate() {
         let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
-        let (f0, f1) = (f.get(b).map_err(|e| candle(e, "features"))?, f.get(n + b).map_err(|e| candle(e, "features"))?);
+        let w = weights.narrow(0, start, m.weight.len()).map_err(|e| candle(e, "weights"))?;
+        start += m.weight.len();
         let (l, t) =
-            pair_loss(&f0, &f1, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
+            weighted_loss(&w, m, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
         if !t.total.is_finite() {
             return Err(Error::Invalid(format!(
                 "non-finite loss in pair {} {}/{} ({t:?}); stopping (nothing is skipped)",
@@ -184,6 +189,27 @@ pub fn batch_loss(
     let total =
         (total.ok_or_else(|| Error::Invalid("an empty batch".into()))? / n as f64).map_err(|e| candle(e, "loss"))?;
     Ok((total, terms))
+}
+
+/// Every pair's matches on the descriptors f [2B, HW, 32] (views 0 then views 1), and the
+/// differentiable weights of all of them, concatenated in pair order: one set of gathers
+/// over f for the whole batch (a per-pair narrow of f made a gradient of f's full size for
+/// each view in backward).
+fn match_all(
+    f: &Tensor,
+    v0: &[PreparedFrame],
+    v1: &[PreparedFrame],
+    cfg: &LossConfig,
+) -> candle_core::Result<(Vec<Matches>, Tensor)> {
+    let (views, hw, dim) = f.dims3()?;
+    let raw: Vec<f32> = f.detach().flatten_all()?.to_vec1()?;
+    let view = |v: usize| &raw[v * hw * dim..(v + 1) * hw * dim];
+    let n = v0.len();
+    let found: Vec<_> =
+        (0..n).map(|b| match_views(view(b), view(n + b), &v0[b], &v1[b], cfg)).collect::<candle_core::Result<_>>()?;
+    let plans: Vec<_> = found.iter().enumerate().map(|(b, (_, p))| (p, [(b * hw, hw), ((n + b) * hw, hw)])).collect();
+    let w = ratio_weights_rows(&f.reshape((views * hw, dim))?, &plans)?;
+    Ok((found.into_iter().map(|(m, _)| m).collect(), w))
 }
 
 /// `bench train`: one training step on a synthetic batch of `batch` pairs of 128x128 views,

@@ -7,7 +7,7 @@ use crate::model::net::FEAT_DIM;
 use crate::prep::frame::PreparedFrame;
 use crate::register::diff::{align_t, ratio_weights_t, MatchPlan};
 use crate::register::ransac::{draw_subsets, RansacConfig};
-use crate::register::{depth_mask, matched_points};
+use crate::register::{depth_mask, matched_points, Matches};
 use crate::render::loss::{depth_loss, rgb_loss};
 use crate::render::{points_to_ndc, render, transform_points, RenderConfig};
 use candle_core::{DType, Device, Result, Tensor};
@@ -111,12 +111,37 @@ pub fn pair_loss(
     cfg: &LossConfig,
     draw: impl FnOnce(usize) -> Vec<Vec<usize>>,
 ) -> Result<(Tensor, Terms)> {
-    let (a, b) = (View::new(v0)?, View::new(v1)?);
     let d0: Vec<f32> = f0.detach().flatten_all()?.to_vec1()?;
     let d1: Vec<f32> = f1.detach().flatten_all()?.to_vec1()?;
+    let (m, plan) = match_views(&d0, &d1, v0, v1, cfg)?;
+    let w = ratio_weights_t(f0, f1, &plan)?;
+    weighted_loss(&w, &m, v0, v1, cfg, draw)
+}
+
+/// The ratio-test matches of two views' raw descriptors d0, d1 ([HW, 32] row-major), pixels
+/// without depth left out, and their plan for the differentiable weights.
+pub fn match_views(
+    d0: &[f32],
+    d1: &[f32],
+    v0: &PreparedFrame,
+    v1: &PreparedFrame,
+    cfg: &LossConfig,
+) -> Result<(Matches, MatchPlan)> {
     let (px0, px1) = (&v0.img_pts[0], &v1.img_pts[0]);
-    let (m, plan) = MatchPlan::search(&d0, &d1, FEAT_DIM, &depth_mask(px0), &depth_mask(px1), cfg.matches)?;
-    let w = ratio_weights_t(f0, f1, &plan)?.to_dtype(DType::F64)?;
+    MatchPlan::search(d0, d1, FEAT_DIM, &depth_mask(px0), &depth_mask(px1), cfg.matches)
+}
+
+/// [`pair_loss`] from the matches `m` and their differentiable weights `w`.
+pub fn weighted_loss(
+    w: &Tensor,
+    m: &Matches,
+    v0: &PreparedFrame,
+    v1: &PreparedFrame,
+    cfg: &LossConfig,
+    draw: impl FnOnce(usize) -> Vec<Vec<usize>>,
+) -> Result<(Tensor, Terms)> {
+    let (a, b) = (View::new(v0)?, View::new(v1)?);
+    let w = w.to_dtype(DType::F64)?;
     let pick = |f: &PreparedFrame, idx: &[u32]| -> Result<Tensor> {
         let v: Vec<f64> = matched_points(&f.img_pts[0], idx).into_iter().flatten().collect();
         Tensor::from_vec(v, (idx.len(), 3), &Device::Cpu)
