@@ -46,6 +46,15 @@ pub(super) fn leaky_grad(g: &Tensor, y: &Tensor, s: f64) -> Result<Tensor> {
     g.contiguous()?.apply_op2_no_bwd(y, &LeakyGrad(s))
 }
 
+/// [`leaky_grad`] when the op ended in a leaky ReLU of slope `act`, else g as it is
+/// (contiguous): the gradient of what went into the activation.
+pub(super) fn act_grad(g: &Tensor, y: &Tensor, act: Option<f64>) -> Result<Tensor> {
+    match act {
+        Some(s) => leaky_grad(g, y, s),
+        None => g.contiguous(),
+    }
+}
+
 /// Refuses a slope for which [`leaky_grad`]'s mask from the output would be wrong.
 pub(super) fn check_output_mask_slope(op: &str, s: f64) -> Result<()> {
     if !(s >= 0.0) {

@@ -10,7 +10,7 @@
 //! Also here, as the other per-row scaling: KPConv's division of its rows by the neighbour
 //! counts ([`div_rows`]).
 
-use super::act::{check_output_mask_slope, leak, leaky_grad};
+use super::act::{act_grad, check_output_mask_slope, leak};
 use super::linear::{self, Weight};
 use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
@@ -330,19 +330,10 @@ impl Normalise {
     /// dx of [`Normalise::bwd`] at input x and weight values wv (output y, output gradient
     /// dy), with the sums [S0 per (g, c), then S1 per (g, c)] it was made from.
     fn input_grad(&self, x: &Tensor, wv: &[f64], y: &Tensor, dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
-        self.input_grad_masked(x, wv, &self.masked(y, dy)?)
+        self.input_grad_masked(x, wv, &act_grad(dy, y, self.act)?)
     }
 
-    /// dy through the activation (of output y): the gradient of what was normalised (plus
-    /// the residual).
-    fn masked(&self, y: &Tensor, dy: &Tensor) -> Result<Tensor> {
-        match self.act {
-            Some(s) => leaky_grad(dy, y, s),
-            None => dy.contiguous(),
-        }
-    }
-
-    /// [`Normalise::input_grad`] from the gradient [`Normalise::masked`] gives.
+    /// [`Normalise::input_grad`] from dy already through the activation ([`act_grad`]).
     fn input_grad_masked(&self, x: &Tensor, wv: &[f64], dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
         let d = self.d;
         let mean = Arc::new(self.mean().to_vec());
@@ -420,7 +411,7 @@ impl CustomOp3 for LinearNorm {
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let z = self.residual_of.as_ref().unwrap_or(third);
-        let g = self.norm.masked(y, dy)?;
+        let g = act_grad(dy, y, self.norm.act)?;
         let (dz, _) = self.norm.input_grad_masked(z, &vec![1.0; self.norm.d.c], &g)?;
         let (dx, dw) = linear::grads(x, w, &dz, Weight::OutIn)?;
         Ok((Some(dx), Some(dw), self.residual_of.is_some().then_some(g)))
@@ -521,25 +512,37 @@ impl ChannelBias {
             bail!("channel bias: a residual of {} values for {:?}", r.map_or(0, |r| r.len()), sx.dims());
         }
         let act = self.act.map(T::from_f64);
+        // The residual and the activation of values just written (a plane of a map, a slab of
+        // rows), while they are in cache: a map's slab of all channels is megabytes.
+        let finish = |o: &mut [T], r: Option<&[T]>| {
+            if let Some(r) = r {
+                for (o, &v) in o.iter_mut().zip(r) {
+                    *o = *o + v;
+                }
+            }
+            if let Some(s) = act {
+                for o in o.iter_mut() {
+                    *o = leak(*o, *o, s);
+                }
+            }
+        };
         let (slab, per) = (d.c * d.i, d.slabs());
         let out = par_zeroed(d.len(), slab * per, |task, ot| {
             let at = task * slab * per;
             let xt = &x[at..][..ot.len()];
             for (j, (os, xs)) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)).enumerate() {
-                for ((op, xp), &bc) in os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b) {
+                let rs = r.map(|r| &r[at + j * slab..][..slab]);
+                let planes = os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b);
+                for (k, ((op, xp), &bc)) in planes.enumerate() {
                     for (o, &v) in op.iter_mut().zip(xp) {
                         *o = v + bc;
                     }
-                }
-                if let Some(r) = r {
-                    for (o, &v) in os.iter_mut().zip(&r[at + j * slab..][..slab]) {
-                        *o = *o + v;
+                    if d.i > 1 {
+                        finish(op, rs.map(|r| &r[k * d.i..][..d.i]));
                     }
                 }
-                if let Some(s) = act {
-                    for o in os.iter_mut() {
-                        *o = leak(*o, *o, s);
-                    }
+                if d.i == 1 {
+                    finish(os, rs);
                 }
             }
         });
@@ -548,10 +551,7 @@ impl ChannelBias {
 
     /// dy through the activation, then db.
     fn grads(&self, b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor)> {
-        let g = match self.act {
-            Some(s) => leaky_grad(dy, y, s)?,
-            None => dy.contiguous()?,
-        };
+        let g = act_grad(dy, y, self.act)?;
         let db = g.apply_op1_no_bwd(&ChannelSum(self.d))?.to_dtype(b.dtype())?;
         Ok((g, db))
     }
@@ -921,6 +921,12 @@ mod tests {
             let apart = vjp(&inputs, |t| leaky_relu(&channel_bias(&t[0], &t[1])?, slope));
             assert_eq!(bits(&ours), bits(&apart), "no residual, slope {slope}");
         }
+        // Rows [N, C] too, where the join runs over whole slabs of channels.
+        let (xr, rr) = (f32(uniform(&[9000, 7], -1.0, 1.0, 197)), f32(uniform(&[9000, 7], -1.0, 1.0, 198)));
+        let inputs = [xr, f32(uniform(&[7], -1.0, 1.0, 199)), rr];
+        let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], Some(&t[2]), Some(0.1)));
+        let apart = vjp(&inputs, |t| add_leaky(&channel_bias(&t[0], &t[1])?, &t[2], 0.1));
+        assert_eq!(bits(&ours), bits(&apart), "rows");
         let small = |seed| uniform(&[2, 3, 4, 5], -1.0, 1.0, seed);
         check(
             &[small(194), uniform(&[3], -1.0, 1.0, 195), small(196)],
