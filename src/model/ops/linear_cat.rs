@@ -92,7 +92,16 @@ impl Parts {
 
     /// The columns of part `i` of w [O, Ca + Cb] as an [O, C_i] matrix.
     fn weight<'a, T>(&self, w: &'a [T], i: usize) -> Mat<'a, T> {
-        Mat { data: &w[if i == 0 { 0 } else { self.ca }..], rs: self.ca + self.cb, cs: 1 }
+        Mat { data: &w[self.first(i)..], rs: self.ca + self.cb, cs: 1 }
+    }
+
+    /// The first column of part `i` in W.
+    fn first(&self, i: usize) -> usize {
+        if i == 0 {
+            0
+        } else {
+            self.ca
+        }
     }
 
     fn width(&self, i: usize) -> usize {
@@ -200,7 +209,7 @@ impl LinearCat {
                 // SAFETY: part i's columns of dw lie in the capacity (row stride Ca + Cb), the
                 // operands fit (asserted); slot 0 writes each of them, later slots add.
                 unsafe {
-                    let dst = dw.as_mut_ptr().add(if i == 0 { 0 } else { q.ca });
+                    let dst = dw.as_mut_ptr().add(q.first(i));
                     super::gemm_to(dst, q.ca + q.cb, s > 0, dys, xs, (q.o, q.width(i), q.p), super::gemm_par());
                 }
             }
