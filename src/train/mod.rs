@@ -164,16 +164,13 @@ pub fn batch_loss(
     let batch = NetBatch::from_frames(&slots)?;
     let f = net.forward(&batch, ctx).map_err(|e| candle(e, "network"))?;
     let n = v0.len();
-    let (matched, weights) = match_all(&f, v0, v1, cfg).map_err(|e| candle(e, "matches"))?;
+    let matched = match_all(&f, v0, v1, cfg).map_err(|e| candle(e, "matches"))?;
     let mut total: Option<Tensor> = None;
     let mut terms = Terms::default();
-    let mut start = 0;
-    for (b, m) in matched.iter().enumerate() {
+    for (b, (m, w)) in matched.iter().enumerate() {
         let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
-        let w = weights.narrow(0, start, m.weight.len()).map_err(|e| candle(e, "weights"))?;
-        start += m.weight.len();
         let (l, t) =
-            weighted_loss(&w, m, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
+            weighted_loss(w, m, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
         if !t.total.is_finite() {
             return Err(Error::Invalid(format!(
                 "non-finite loss in pair {} {}/{} ({t:?}); stopping (nothing is skipped)",
@@ -191,16 +188,15 @@ pub fn batch_loss(
     Ok((total, terms))
 }
 
-/// Every pair's matches on the descriptors f [2B, HW, 32] (views 0 then views 1), and the
-/// differentiable weights of all of them, concatenated in pair order: one set of gathers
-/// over f for the whole batch (a per-pair narrow of f made a gradient of f's full size for
-/// each view in backward).
+/// Every pair's matches on the descriptors f [2B, HW, 32] (views 0 then views 1), each with
+/// its differentiable weights, all made by one set of gathers over f for the whole batch (a
+/// per-pair narrow of f made a gradient of f's full size for each view in backward).
 fn match_all(
     f: &Tensor,
     v0: &[PreparedFrame],
     v1: &[PreparedFrame],
     cfg: &LossConfig,
-) -> candle_core::Result<(Vec<Matches>, Tensor)> {
+) -> candle_core::Result<Vec<(Matches, Tensor)>> {
     let (views, hw, dim) = f.dims3()?;
     let raw: Vec<f32> = f.detach().flatten_all()?.to_vec1()?;
     let view = |v: usize| &raw[v * hw * dim..(v + 1) * hw * dim];
@@ -209,7 +205,14 @@ fn match_all(
         (0..n).map(|b| match_views(view(b), view(n + b), &v0[b], &v1[b], cfg)).collect::<candle_core::Result<_>>()?;
     let plans: Vec<_> = found.iter().enumerate().map(|(b, (_, p))| (p, [(b * hw, hw), ((n + b) * hw, hw)])).collect();
     let w = ratio_weights_rows(&f.reshape((views * hw, dim))?, &plans)?;
-    Ok((found.into_iter().map(|(m, _)| m).collect(), w))
+    let mut start = 0;
+    found
+        .into_iter()
+        .map(|(m, p)| {
+            start += p.len();
+            Ok((m, w.narrow(0, start - p.len(), p.len())?))
+        })
+        .collect()
 }
 
 /// `bench train`: one training step on a synthetic batch of `batch` pairs of 128x128 views,
