@@ -56,10 +56,14 @@ impl Kernel1 for GatherRows {
 impl Kernel1 for ScatterRows {
     fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let (_, c) = rows_cols(shape, "scatter_rows")?;
-        let out = scatter_in_row_ranges(self.rows, c, |range, d| {
-            for (gi, &j) in g.chunks_exact(c.max(1)).zip(self.idx.iter()) {
+        if g.len() != self.idx.len() * c {
+            bail!("scatter_rows: gradient {:?} for {} indices", shape.dims(), self.idx.len());
+        }
+        let out = scatter_in_row_ranges((self.rows, c), (&self.idx, 1), |range, terms, d| {
+            for &i in terms {
+                let (i, j) = (i as usize, self.idx[i as usize]);
                 if let Some(r) = range.local(j) {
-                    for (o, &v) in d[r * c..(r + 1) * c].iter_mut().zip(gi) {
+                    for (o, &v) in d[r * c..(r + 1) * c].iter_mut().zip(&g[i * c..(i + 1) * c]) {
                         *o += v;
                     }
                 }
@@ -110,99 +114,108 @@ pub struct GatherMax {
 
 impl GatherMax {
     /// The maxima of x's channels over query i's neighbours into b and, with `a`, the winning
-    /// neighbour of each (u32::MAX: a shadow row won). `zeros` is the shadow neighbour's row.
-    fn query_max<T: Real>(
-        &self,
-        x: &[T],
-        (m, c): (usize, usize),
-        i: usize,
-        zeros: &[T],
-        b: &mut [T],
-        mut a: Option<&mut [u32]>,
-    ) {
-        for (jj, &j) in self.idx[i * self.k..(i + 1) * self.k].iter().enumerate() {
-            let (xr, w) = match j as usize {
-                j if j < m => (&x[j * c..(j + 1) * c], j as u32),
-                _ => (zeros, u32::MAX),
-            };
-            if jj == 0 {
-                b.copy_from_slice(xr);
-                if let Some(a) = a.as_deref_mut() {
-                    a.fill(w);
-                }
-                continue;
-            }
-            max_step::run(b, a.as_deref_mut(), xr, w);
-        }
+    /// neighbour of each (u32::MAX: a shadow row won).
+    fn query_max<T: Real>(&self, x: &[T], mc: (usize, usize), i: usize, b: &mut [T], a: Option<&mut [u32]>) {
+        max_over::run(b, a, x, mc, &self.idx[i * self.k..(i + 1) * self.k]);
     }
 }
 
-/// One neighbour's step of [`GatherMax`]: b = x where x > b (b kept where equal or NaN), and
-/// a = w there. Compiled by LLVM for AVX2, this select became a masked store, microcoded on
-/// AMD Zen and 3x slower than SSE2; in f32 it runs on explicit AVX max and blend instead,
-/// whose semantics are exactly the select's.
-mod max_step {
+/// The max of x [M, C] over a query's neighbours (a shadow neighbour, index M or more, reads
+/// 0): b = the first neighbour's values, replaced by each later neighbour's where greater
+/// (kept where equal or NaN, so the first maximal neighbour wins, as torch's max(dim)
+/// picks), and a = the winner's index. Each block of channels stays in registers over all
+/// the neighbours: a select per neighbour stored back to memory became a masked store
+/// (microcoded on AMD Zen, the argmax 4x slower than the max alone).
+mod max_over {
     use super::Real;
     use candle_core::DType;
 
-    pub(super) fn run<T: Real>(b: &mut [T], a: Option<&mut [u32]>, x: &[T], w: u32) {
-        assert_eq!(b.len(), x.len(), "gather_max: row lengths");
+    pub(super) fn run<T: Real>(b: &mut [T], a: Option<&mut [u32]>, x: &[T], (m, c): (usize, usize), nbrs: &[u32]) {
+        assert!(b.len() == c && !nbrs.is_empty() && x.len() >= m * c, "gather_max: row lengths");
+        assert!(a.as_ref().is_none_or(|a| a.len() == c), "gather_max: argmax row length");
         #[cfg(target_arch = "x86_64")]
         if T::DTYPE == DType::F32 && std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: T is f32 (its DTYPE says so), so the slices are f32 slices of the same
-            // lengths; the CPU has AVX2 (checked just above).
+            // SAFETY: T is f32 (its DTYPE says so), so the slices are f32 slices; the CPU has
+            // AVX2 (checked just above).
             unsafe {
                 let b = std::slice::from_raw_parts_mut(b.as_mut_ptr().cast::<f32>(), b.len());
                 let x = std::slice::from_raw_parts(x.as_ptr().cast::<f32>(), x.len());
-                return avx2(b, a, x, w);
+                return avx2(b, a, x, (m, c), nbrs);
             }
         }
-        scalar(b, a, x, w)
+        scalar(b, a, x, (m, c), nbrs, 0)
     }
 
-    fn scalar<T: Real>(b: &mut [T], a: Option<&mut [u32]>, x: &[T], w: u32) {
-        match a {
-            None => b.iter_mut().zip(x).for_each(|(bv, &xv)| *bv = if xv > *bv { xv } else { *bv }),
-            Some(a) => {
-                for ((bv, av), &xv) in b.iter_mut().zip(a.iter_mut()).zip(x) {
-                    let gt = xv > *bv;
-                    *bv = if gt { xv } else { *bv };
-                    *av = if gt { w } else { *av };
+    /// A winning neighbour's index as the argmax records it.
+    fn tag(j: u32, m: usize) -> u32 {
+        if (j as usize) < m {
+            j
+        } else {
+            u32::MAX
+        }
+    }
+
+    /// Channels `from..c` into b and a (which hold those channels only).
+    fn scalar<T: Real>(
+        b: &mut [T],
+        mut a: Option<&mut [u32]>,
+        x: &[T],
+        (m, c): (usize, usize),
+        nbrs: &[u32],
+        from: usize,
+    ) {
+        for (o, ch) in (from..c).enumerate() {
+            let val = |j: u32| if (j as usize) < m { x[j as usize * c + ch] } else { T::zero() };
+            let (mut bv, mut av) = (val(nbrs[0]), tag(nbrs[0], m));
+            for &j in &nbrs[1..] {
+                let v = val(j);
+                if v > bv {
+                    (bv, av) = (v, tag(j, m));
                 }
+            }
+            b[o] = bv;
+            if let Some(a) = a.as_deref_mut() {
+                a[o] = av;
             }
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn avx2(b: &mut [f32], a: Option<&mut [u32]>, x: &[f32], w: u32) {
+    fn avx2(b: &mut [f32], a: Option<&mut [u32]>, x: &[f32], (m, c): (usize, usize), nbrs: &[u32]) {
         use std::arch::x86_64::*;
-        let n = b.len() / 8 * 8;
-        // SAFETY (every block): loads and stores of 8 lanes at l < n <= len of b, x and a.
+        let n = c / 8 * 8;
+        // SAFETY: 8 lanes from l < n <= c of a real neighbour's row, inside x (run's assert).
+        let load = |j: u32, l: usize| match (j as usize) < m {
+            true => unsafe { _mm256_loadu_ps(x.as_ptr().add(j as usize * c + l)) },
+            false => _mm256_setzero_ps(),
+        };
         match a {
             None => {
                 for l in (0..n).step_by(8) {
-                    unsafe {
-                        let (bp, xv) = (b.as_mut_ptr().add(l), _mm256_loadu_ps(x.as_ptr().add(l)));
-                        // max_ps(x, b) = x > b ? x : b.
-                        _mm256_storeu_ps(bp, _mm256_max_ps(xv, _mm256_loadu_ps(bp)));
-                    }
+                    // max_ps(x, b) = x > b ? x : b.
+                    let bv = nbrs[1..].iter().fold(load(nbrs[0], l), |bv, &j| _mm256_max_ps(load(j, l), bv));
+                    // SAFETY: 8 lanes at l < n <= len of b.
+                    unsafe { _mm256_storeu_ps(b.as_mut_ptr().add(l), bv) };
                 }
-                scalar(&mut b[n..], None, &x[n..], w);
+                scalar(&mut b[n..], None, x, (m, c), nbrs, n);
             }
             Some(a) => {
-                assert_eq!(a.len(), b.len(), "gather_max: argmax row length");
-                let wv = _mm256_castsi256_ps(_mm256_set1_epi32(w as i32));
+                let tag = |j: u32| _mm256_castsi256_ps(_mm256_set1_epi32(tag(j, m) as i32));
                 for l in (0..n).step_by(8) {
-                    unsafe {
-                        let (bp, ap) = (b.as_mut_ptr().add(l), a.as_mut_ptr().add(l).cast::<f32>());
-                        let (xv, bv) = (_mm256_loadu_ps(x.as_ptr().add(l)), _mm256_loadu_ps(bp));
+                    let (mut bv, mut av) = (load(nbrs[0], l), tag(nbrs[0]));
+                    for &j in &nbrs[1..] {
+                        let xv = load(j, l);
                         let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(xv, bv);
-                        _mm256_storeu_ps(bp, _mm256_blendv_ps(bv, xv, gt));
-                        _mm256_storeu_ps(ap, _mm256_blendv_ps(_mm256_loadu_ps(ap), wv, gt));
+                        (bv, av) = (_mm256_blendv_ps(bv, xv, gt), _mm256_blendv_ps(av, tag(j), gt));
+                    }
+                    // SAFETY: 8 lanes at l < n <= len of b and of a (run's assert).
+                    unsafe {
+                        _mm256_storeu_ps(b.as_mut_ptr().add(l), bv);
+                        _mm256_storeu_ps(a.as_mut_ptr().add(l).cast::<f32>(), av);
                     }
                 }
-                scalar(&mut b[n..], Some(&mut a[n..]), &x[n..], w);
+                scalar(&mut b[n..], Some(&mut a[n..]), x, (m, c), nbrs, n);
             }
         }
     }
@@ -215,18 +228,19 @@ impl Kernel1 for GatherMax {
             bail!("gather_max: {} indices are not a multiple of K = {}", self.idx.len(), self.k);
         }
         let n = self.idx.len() / self.k;
-        let zeros = vec![T::zero(); c];
         let out = par_zeroed(n * c, GATHER_ROWS * c, |t, b| {
             for (r, b) in b.chunks_exact_mut(c.max(1)).enumerate() {
-                self.query_max(x, (m, c), t * GATHER_ROWS + r, &zeros, b, None);
+                self.query_max(x, (m, c), t * GATHER_ROWS + r, b, None);
             }
         });
         Ok((out, Shape::from((n, c))))
     }
 }
 
-/// Row ranges of dx that [`GatherMaxBwd`] and [`ScatterRows`] scatter into in parallel.
-const BWD_ROW_PARTS: usize = 4;
+/// Row ranges of dx that [`GatherMaxBwd`] and [`ScatterRows`] scatter into in parallel:
+/// enough to balance the threads. The bits do not depend on it (see
+/// [`scatter_in_row_ranges`]).
+const BWD_ROW_PARTS: usize = 32;
 
 /// One task's rows of a scatter: `rows` rows from `first` on.
 #[derive(Clone, Copy)]
@@ -245,12 +259,28 @@ impl RowRange {
     }
 }
 
-/// An [M, C] gradient scattered in parallel: each of [`BWD_ROW_PARTS`] fixed row ranges gets
-/// its zeroed rows from `f(range, rows)`, which adds the terms landing there in term order. So
-/// every element sums its terms in the order of one serial scatter, whatever the threads.
-fn scatter_in_row_ranges<T: Real>(m: usize, c: usize, f: impl Fn(RowRange, &mut [T]) + Sync) -> Vec<T> {
+/// An [M, C] gradient scattered in parallel from groups of `k` indices into its rows (a
+/// query's neighbours, or single indices): each of [`BWD_ROW_PARTS`] row ranges gets its
+/// zeroed rows and, in order, the groups with an index there, and `f(range, groups, rows)`
+/// adds those groups' terms that land in the range. So every element sums its terms in the
+/// order of one serial scatter, whatever the threads or the ranges, and a range reads only
+/// its own groups' terms (each range reading every term was most of the V2G backward).
+fn scatter_in_row_ranges<T: Real>(
+    (m, c): (usize, usize),
+    (idx, k): (&[u32], usize),
+    f: impl Fn(RowRange, &[u32], &mut [T]) + Sync,
+) -> Vec<T> {
     let per = m.div_ceil(BWD_ROW_PARTS).max(1);
-    par_zeroed(m * c, per * c.max(1), |p, d| f(RowRange { first: p * per, rows: d.len() / c.max(1) }, d))
+    let mut groups = vec![Vec::new(); m.div_ceil(per)];
+    for (i, group) in idx.chunks_exact(k.max(1)).enumerate() {
+        for &j in group.iter().filter(|&&j| (j as usize) < m) {
+            let list: &mut Vec<u32> = &mut groups[j as usize / per];
+            if list.last() != Some(&(i as u32)) {
+                list.push(i as u32);
+            }
+        }
+    }
+    par_zeroed(m * c, per * c.max(1), |p, d| f(RowRange { first: p * per, rows: d.len() / c.max(1) }, &groups[p], d))
 }
 
 /// Backward of [`GatherMax`] on (g, x): dx[argmax] += g, the argmax found again from the
@@ -267,14 +297,11 @@ impl Kernel2 for GatherMaxBwd {
         if cg != c || n * self.0.k != self.0.idx.len() {
             bail!("gather_max backward: gradient {:?} for input {:?} and K = {}", sg.dims(), sx.dims(), self.0.k);
         }
-        let zeros = vec![T::zero(); c];
-        let mut arg = vec![u32::MAX; n * c];
-        arg.par_chunks_mut(c.max(1))
-            .enumerate()
-            .for_each_init(|| vec![T::zero(); c], |best, (i, a)| self.0.query_max(x, (m, c), i, &zeros, best, Some(a)));
-        let dx = scatter_in_row_ranges(m, c, |range, d| {
-            for (ra, rg) in arg.chunks_exact(c.max(1)).zip(g.chunks_exact(c.max(1))) {
-                for (ch, (&j, &gv)) in ra.iter().zip(rg).enumerate() {
+        let dx = scatter_in_row_ranges((m, c), (&self.0.idx, self.0.k), |range, queries, d| {
+            let (mut best, mut arg) = (vec![T::zero(); c], vec![u32::MAX; c]);
+            for &i in queries {
+                self.0.query_max(x, (m, c), i as usize, &mut best, Some(&mut arg));
+                for (ch, (&j, &gv)) in arg.iter().zip(&g[i as usize * c..][..c]).enumerate() {
                     if let Some(r) = range.local(j) {
                         d[r * c + ch] += gv;
                     }
@@ -587,33 +614,32 @@ mod tests {
         assert!(got.iter().filter(|&&p| p).count() > m / 4, "too few positive rows to test anything");
     }
 
-    /// The f32 step (AVX2 where the CPU has it) is the select `x > b ? x : b` bit for bit:
-    /// ties keep b (also +0 against -0), NaN never wins, a tail shorter than 8 lanes.
+    /// The f32 max (AVX2 where the CPU has it) is the chain of selects `x > b ? x : b` over
+    /// the neighbours, bit for bit, with its argmax: ties keep the earlier neighbour (also +0
+    /// against -0), NaN never wins (and a NaN first neighbour stays), a shadow neighbour
+    /// reads 0 and records u32::MAX, repeated neighbours, a tail shorter than 8 lanes.
     #[test]
-    fn max_step_in_f32_is_the_select() {
-        let x: Vec<f32> =
-            [1.0, -0.0, 0.0, f32::NAN, 2.0, -3.0, 5.0, 0.5, 7.0, -0.0, 4.0, 1.0, 9.0, f32::NAN, -1.0, 2.5]
-                .iter()
-                .cycle()
-                .take(19)
-                .copied()
-                .collect();
-        let b0: Vec<f32> = [1.0, 0.0, -0.0, 1.0, f32::NAN, -2.0, 6.0, 0.5, 0.0, 0.0, -4.0, 3.0]
-            .iter()
-            .cycle()
-            .take(19)
-            .copied()
-            .collect();
-        let (mut b, mut a, mut b_only) = (b0.clone(), vec![7u32; 19], b0.clone());
-        max_step::run(&mut b, Some(&mut a), &x, 3);
-        max_step::run(&mut b_only, None, &x, 3);
-        for l in 0..19 {
-            let gt = x[l] > b0[l];
-            let want = if gt { x[l] } else { b0[l] };
-            assert_eq!(b[l].to_bits(), want.to_bits(), "lane {l}");
-            assert_eq!(b_only[l].to_bits(), want.to_bits(), "lane {l}");
-            assert_eq!(a[l], if gt { 3 } else { 7 }, "lane {l}");
+    fn max_over_in_f32_is_the_chain_of_selects() {
+        let vals = [1.0, -0.0, 0.0, f32::NAN, 2.0, -3.0, 5.0, 0.5, 7.0, -0.0, 4.0, 1.0, 9.0, f32::NAN, -1.0, 2.5];
+        let (m, c) = (5, 19);
+        let x: Vec<f32> = vals.iter().cycle().skip(3).step_by(3).take(m * c).copied().collect();
+        for nbrs in [&[2u32, 5, 0, 2, 4, 1, 3][..], &[3, 0, 9, 1], &[5, 4], &[1]] {
+            let (mut b, mut a, mut b_only) = (vec![0f32; c], vec![7u32; c], vec![0f32; c]);
+            max_over::run(&mut b, Some(&mut a), &x, (m, c), nbrs);
+            max_over::run(&mut b_only, None, &x, (m, c), nbrs);
+            for ch in 0..c {
+                let val = |j: u32| if (j as usize) < m { x[j as usize * c + ch] } else { 0.0 };
+                let tag = |j: u32| if (j as usize) < m { j } else { u32::MAX };
+                let (mut want, mut arg) = (val(nbrs[0]), tag(nbrs[0]));
+                for &j in &nbrs[1..] {
+                    (want, arg) = if val(j) > want { (val(j), tag(j)) } else { (want, arg) };
+                }
+                assert_eq!(b[ch].to_bits(), want.to_bits(), "{nbrs:?} channel {ch}");
+                assert_eq!(b_only[ch].to_bits(), want.to_bits(), "{nbrs:?} channel {ch}");
+                assert_eq!(a[ch], arg, "{nbrs:?} channel {ch}");
+            }
         }
+        assert!(x.iter().any(|v| v.is_nan()) && x.iter().any(|v| v.to_bits() == (-0.0f32).to_bits()));
     }
 
     #[test]
