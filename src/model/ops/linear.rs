@@ -1,7 +1,9 @@
 //! Dense layers on rows, y = x W^T for PyTorch's [out, in] weights or y = x W for [in, out]
 //! ones, as one op. Each product calls the gemm crate as candle's matmul does (the same
 //! strides, the output written without being read, beta 1, rayon on the pool's threads),
-//! so the bits are candle's; but the output is not zeroed on the calling thread first
+//! so the bits are candle's, except for weight gradients over more than 4096 rows, which
+//! are summed from pieces along the rows ([`super::gemm_sum`]); but the output is not
+//! zeroed on the calling thread first
 //! (candle's matmul makes a `vec![0; m n]` that gemm then overwrites), and a training graph
 //! holds one node where `x.matmul(&w.t())` made two, each with a gradient candle zeroes and
 //! adds into.
@@ -29,12 +31,13 @@ fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize,
     }
     assert!(a.fits(m, k) && b.fits(k, n), "linear: gemm operands out of bounds (m {m}, n {n}, k {k})");
     dst.reserve_exact(m * n);
-    // SAFETY: a and b fit their slices (asserted above); dst has room for the m x n result
-    // (row stride n) and aliases neither operand. Without `acc` gemm writes every element
-    // without reading it, as candle's matmul relies on too (alpha 0, read_dst false), so all
-    // m n elements are initialised before set_len.
+    let terms: Vec<_> = super::split_k(a, b, k).collect();
+    // SAFETY: a and b fit their slices (asserted above), hence so do their pieces; dst has
+    // room for the m x n result (row stride n) and aliases neither operand. Without `acc`
+    // every element is written without being read (gemm's alpha 0, read_dst false, as
+    // candle's matmul relies on too), so all m n elements are initialised before set_len.
     unsafe {
-        super::gemm_to(dst.as_mut_ptr(), n, false, a, b, (m, n, k), super::gemm_par());
+        super::gemm_sum(dst.as_mut_ptr(), n, false, &terms, (m, n));
         dst.set_len(m * n);
     }
     dst
@@ -179,10 +182,25 @@ mod tests {
         assert_eq!(bits(&ours), bits(&candle), "[in, out] weight");
     }
 
-    /// The pool's thread count splits the work, never a sum: one thread gives the same bits.
+    /// Over more than 4096 rows the weight gradient is summed from pieces along the rows:
+    /// candle's to rounding (the values and the input gradient still to the bit).
+    #[test]
+    fn weight_gradient_over_many_rows_is_candle_matmuls_to_rounding() {
+        let (n, c, o) = (9000, 45, 70);
+        let x = uniform(&[n, c], -1.0, 1.0, 203).to_dtype(DType::F32).unwrap();
+        let w = uniform(&[o, c], -1.0, 1.0, 204).to_dtype(DType::F32).unwrap();
+        let ours = vjp(&[x.clone(), w.clone()], |t| linear(&t[0], &t[1], Weight::OutIn));
+        let candle = vjp(&[x, w], |t| t[0].matmul(&t[1].t()?));
+        assert_eq!(bits(&ours[..2]), bits(&candle[..2]));
+        let r = crate::model::ops::conv::tests::rel(&ours[2..], &candle[2..]);
+        assert!(r[0] < 1e-6, "weight gradient off by {r:?}");
+    }
+
+    /// The pool's thread count splits the work, never a sum (the weight gradient's pieces are
+    /// fixed by the rows): one thread gives the same bits.
     #[test]
     fn linear_bits_do_not_depend_on_the_threads() {
-        let x = uniform(&[2000, 64], -1.0, 1.0, 205).to_dtype(DType::F32).unwrap();
+        let x = uniform(&[9000, 64], -1.0, 1.0, 205).to_dtype(DType::F32).unwrap();
         let w = uniform(&[96, 64], -1.0, 1.0, 206).to_dtype(DType::F32).unwrap();
         let run = || vjp(&[x.clone(), w.clone()], |t| linear(&t[0], &t[1], Weight::OutIn));
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);

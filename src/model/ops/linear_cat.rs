@@ -198,21 +198,21 @@ impl LinearCat {
         d
     }
 
-    /// dW_i = sum_s dy_s^T [O, P] part_s [P, C_i], into W's columns of part i, slots in order.
+    /// dW_i = sum_s dy_s^T [O, P] part_s [P, C_i], into W's columns of part i: the slots'
+    /// products, in pieces along P, summed in order.
     fn weight_grad<T: Real>(&self, dy: &[T], a: &[T], b: &[T]) -> Vec<T> {
         let q = self.parts;
         let mut dw: Vec<T> = Vec::with_capacity(q.o * (q.ca + q.cb));
         for (i, x) in [a, b].into_iter().enumerate() {
+            let mut terms = Vec::new();
             for s in 0..q.s {
                 let (dys, xs) = (q.slot(dy, q.arr[2], q.o, s).t(), q.slot(x, q.arr[i], q.width(i), s));
                 assert!(dys.fits(q.o, q.p) && xs.fits(q.p, q.width(i)), "linear_cat: weight gradient out of bounds");
-                // SAFETY: part i's columns of dw lie in the capacity (row stride Ca + Cb), the
-                // operands fit (asserted); slot 0 writes each of them, later slots add.
-                unsafe {
-                    let dst = dw.as_mut_ptr().add(q.first(i));
-                    super::gemm_to(dst, q.ca + q.cb, s > 0, dys, xs, (q.o, q.width(i), q.p), super::gemm_par());
-                }
+                terms.extend(super::split_k(dys, xs, q.p));
             }
+            // SAFETY: part i's columns of dw lie in the capacity (row stride Ca + Cb), the
+            // operands fit (asserted), and the sum writes each of those elements.
+            unsafe { super::gemm_sum(dw.as_mut_ptr().add(q.first(i)), q.ca + q.cb, false, &terms, (q.o, q.width(i))) };
         }
         // SAFETY: both parts' columns together are every element.
         unsafe { dw.set_len(q.o * (q.ca + q.cb)) };

@@ -134,6 +134,62 @@ pub(crate) unsafe fn gemm_to<T: Real>(
     }
 }
 
+/// Length along k of each piece of [`gemm_sum`]'s products: a piece's operands stay in
+/// L2, and a weight gradient over all of a batch's rows has dozens of pieces for the threads.
+const K_PIECE: usize = 4096;
+
+/// One product a [m, k] b [k, n] of a [`gemm_sum`].
+pub(crate) type Term<'a, T> = (Mat<'a, T>, Mat<'a, T>, usize);
+
+/// Pieces of at most [`K_PIECE`] along k of the product a [m, k] b [k, n].
+pub(crate) fn split_k<'a, T: Copy>(a: Mat<'a, T>, b: Mat<'a, T>, k: usize) -> impl Iterator<Item = Term<'a, T>> {
+    (0..k).step_by(K_PIECE).map(move |k0| {
+        let at = |m: Mat<'a, T>, off: usize| Mat { data: &m.data[off.min(m.data.len())..], ..m };
+        (at(a, k0 * a.cs), at(b, k0 * b.rs), K_PIECE.min(k - k0))
+    })
+}
+
+/// dst [m, n] (row stride `rs`, unit column stride) = the sum of the products `terms`, plus
+/// dst when `acc`. With more than one term, each is a single-threaded product of its own,
+/// in parallel, and they are added in order: gemm splits only m and n across threads, so a
+/// weight gradient (a small output, k = every row of the batch) ran at about a third of
+/// the two cores' rate (docs/BENCHMARKS.md). The bits depend on the terms, not the threads.
+///
+/// # Safety
+/// As [`gemm_to`] for every term.
+pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms: &[Term<T>], (m, n): (usize, usize)) {
+    use rayon::prelude::*;
+    if let [(a, b, k)] = terms {
+        // SAFETY: the caller's contract.
+        return unsafe { gemm_to(dst, rs, acc, *a, *b, (m, n, *k), gemm_par()) };
+    }
+    let parts: Vec<Vec<T>> = terms
+        .par_iter()
+        .map(|&(a, b, k)| {
+            let mut p = Vec::with_capacity(m * n);
+            // SAFETY: p has room for the m x n product (row stride n), which gemm writes
+            // without reading (no `acc`); the operands fit (the caller's contract).
+            unsafe {
+                gemm_to(p.as_mut_ptr(), n, false, a, b, (m, n, k), gemm::Parallelism::None);
+                p.set_len(m * n);
+            }
+            p
+        })
+        .collect();
+    for r in 0..m {
+        // SAFETY: row r of dst holds n elements at r rs (the caller's contract), initialised
+        // where `acc` reads them.
+        let row = unsafe { std::slice::from_raw_parts_mut(dst.add(r * rs), n) };
+        for (t, part) in parts.iter().enumerate() {
+            let src = &part[r * n..(r + 1) * n];
+            match t == 0 && !acc {
+                true => row.copy_from_slice(src),
+                false => row.iter_mut().zip(src).for_each(|(d, &v)| *d = *d + v),
+            }
+        }
+    }
+}
+
 pub(crate) fn fwd1<K: Kernel1>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
     match s {
         CpuStorage::F32(_) => k.run(slice::<f32>(s, l)?, l.shape()).map(|(v, sh)| (CpuStorage::F32(v), sh)),
@@ -211,6 +267,42 @@ pub mod norm;
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// A product summed from pieces along k: the product (to rounding, against f64), written
+    /// into a strided dst without touching the gaps, added to dst with `acc`, and the same bits
+    /// on one thread as on two.
+    #[test]
+    fn gemm_sum_of_pieces_is_the_product_whatever_the_threads() {
+        let (m, n, k, rs) = (5, 7, 2 * K_PIECE + 123, 9);
+        let mut rng = crate::rng::Rng::new(5);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        // a as [m, k] read transposed from [k, m] storage, as a weight gradient reads x.
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        let terms: Vec<_> = split_k(Mat { data: &at, rs: 1, cs: m }, Mat { data: &b, rs: n, cs: 1 }, k).collect();
+        assert_eq!(terms.iter().map(|t| t.2).collect::<Vec<_>>(), [K_PIECE, K_PIECE, 123]);
+        let run = |threads: usize, acc: bool| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let mut d: Vec<f32> = (0..m * rs).map(|i| if i % rs < n { 1.0 } else { f32::NAN }).collect();
+            // SAFETY: d holds m rows of stride rs >= n, all initialised; the terms fit.
+            pool.install(|| unsafe { gemm_sum(d.as_mut_ptr(), rs, acc, &terms, (m, n)) });
+            d
+        };
+        let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let (one, two) = (run(1, false), run(2, false));
+        assert_eq!(bits(&one), bits(&two));
+        let added = run(2, true);
+        for r in 0..m {
+            for j in 0..n {
+                let want: f64 = (0..k).map(|t| a[r * k + t] as f64 * b[t * n + j] as f64).sum();
+                assert!((one[r * rs + j] as f64 - want).abs() < 1e-3, "({r}, {j}): {} vs {want}", one[r * rs + j]);
+                assert!((added[r * rs + j] as f64 - 1.0 - want).abs() < 1e-3, "acc ({r}, {j})");
+            }
+            assert!(one[r * rs + n..(r + 1) * rs].iter().all(|v| v.is_nan()), "row {r}'s gap was written");
+        }
+    }
+
     /// Every chunk arrives zeroed, the last one short, and the output holds what f wrote.
     #[test]
     fn par_zeroed_hands_out_zeroed_chunks_covering_the_output() {
