@@ -167,10 +167,11 @@ mod tests {
     use candle_core::DType;
 
     /// Values and both gradients are candle matmul's to the bit, for either weight layout, at
-    /// sizes with partial gemm tiles.
+    /// sizes with partial gemm tiles, the rows in two pieces (`ops::gemm_rows`).
     #[test]
     fn linear_equals_candle_matmul_bit_for_bit() {
         let (n, c, o) = (1037, 45, 70);
+        assert!(n > crate::model::ops::ROW_PIECE && n < 4096, "one split of the rows, none of the weight gradient");
         let x = uniform(&[n, c], -1.0, 1.0, 200).to_dtype(DType::F32).unwrap();
         let w_oi = uniform(&[o, c], -1.0, 1.0, 201).to_dtype(DType::F32).unwrap();
         let w_io = uniform(&[c, o], -1.0, 1.0, 202).to_dtype(DType::F32).unwrap();

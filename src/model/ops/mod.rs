@@ -134,6 +134,55 @@ pub(crate) unsafe fn gemm_to<T: Real>(
     }
 }
 
+/// Rows per piece of [`gemm_rows`].
+pub(crate) const ROW_PIECE: usize = 1024;
+
+/// A raw output pointer shared by tasks that write disjoint parts of it.
+#[derive(Clone, Copy)]
+struct Out<T>(*mut T);
+// SAFETY: only handed to tasks writing disjoint elements (see gemm_rows).
+unsafe impl<T> Send for Out<T> {}
+unsafe impl<T> Sync for Out<T> {}
+
+impl<T> Out<T> {
+    /// The pointer (a method, so that closures capture the whole wrapper, not its field).
+    fn at(self, i: usize) -> *mut T {
+        self.0.wrapping_add(i)
+    }
+}
+
+/// [`gemm_to`] with the rows of a and dst in pieces of [`ROW_PIECE`], each a single-threaded
+/// product, in parallel: on the network's tall, narrow products (many points or pixels, few
+/// channels) gemm's own split of the threads ran up to 1.4x slower (docs/BENCHMARKS.md), and
+/// the output is first touched by the thread that writes it. The pieces split m only, so
+/// every element is the same sum as in one product (a test compares with candle's matmul
+/// bit for bit); they are fixed by m, not by the threads.
+///
+/// # Safety
+/// As [`gemm_to`].
+pub(crate) unsafe fn gemm_rows<T: Real>(
+    dst: *mut T,
+    rs: usize,
+    acc: bool,
+    a: Mat<T>,
+    b: Mat<T>,
+    (m, n, k): (usize, usize, usize),
+) {
+    use rayon::prelude::*;
+    if m <= ROW_PIECE {
+        // SAFETY: the caller's contract.
+        return unsafe { gemm_to(dst, rs, acc, a, b, (m, n, k), gemm_par()) };
+    }
+    let out = Out(dst);
+    (0..m.div_ceil(ROW_PIECE)).into_par_iter().for_each(|p| {
+        let (r0, rows) = (p * ROW_PIECE, ROW_PIECE.min(m - p * ROW_PIECE));
+        let a = Mat { data: &a.data[r0 * a.rs..], ..a };
+        // SAFETY: rows r0..r0 + rows of dst belong to this task alone; a's rows from r0 on
+        // lie in its slice (it fits m rows), and the rest is the caller's contract.
+        unsafe { gemm_to(out.at(r0 * rs), rs, acc, a, b, (rows, n, k), gemm::Parallelism::None) }
+    });
+}
+
 /// Length along k of each piece of [`gemm_sum`]'s products: a piece's operands stay in
 /// L2, and a weight gradient over all of a batch's rows has dozens of pieces for the threads.
 const K_PIECE: usize = 4096;
@@ -161,7 +210,7 @@ pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms:
     use rayon::prelude::*;
     if let [(a, b, k)] = terms {
         // SAFETY: the caller's contract.
-        return unsafe { gemm_to(dst, rs, acc, *a, *b, (m, n, *k), gemm_par()) };
+        return unsafe { gemm_rows(dst, rs, acc, *a, *b, (m, n, *k)) };
     }
     let parts: Vec<Vec<T>> = terms
         .par_iter()
