@@ -134,12 +134,17 @@ unsafe fn product_to<T: Real>(
     (m, n, k): (usize, usize, usize),
 ) {
     assert!(l.fits(m, k) && r.fits(k, n), "linear_cat: gemm operands out of bounds (m {m}, n {n}, k {k})");
-    let par = super::gemm_par();
-    // SAFETY: the caller's contract, operands checked above.
-    unsafe {
-        match arr {
-            Arrange::Rows => super::gemm_to(dst, n, acc, l, r, (m, n, k), par),
-            Arrange::Planes => super::gemm_to(dst, m, acc, r.t(), l.t(), (n, m, k), par),
+    match arr {
+        // SAFETY: the caller's contract, operands checked above.
+        Arrange::Rows => unsafe { super::gemm_rows(dst, n, acc, l, r, (m, n, k)) },
+        Arrange::Planes => {
+            // The transposed block's columns r0.. are rows r0.. of the product.
+            let out = super::Out(dst);
+            super::by_row_pieces(m, |r0, rows, par| {
+                let l = Mat { data: &l.data[(r0 * l.rs).min(l.data.len())..], ..l };
+                // SAFETY: the caller's contract; each piece writes only its own columns.
+                unsafe { super::gemm_to(out.at(r0), m, acc, r.t(), l.t(), (n, rows, k), par) }
+            });
         }
     }
 }

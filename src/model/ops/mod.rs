@@ -139,24 +139,36 @@ pub(crate) const ROW_PIECE: usize = 1024;
 
 /// A raw output pointer shared by tasks that write disjoint parts of it.
 #[derive(Clone, Copy)]
-struct Out<T>(*mut T);
-// SAFETY: only handed to tasks writing disjoint elements (see gemm_rows).
+pub(crate) struct Out<T>(pub *mut T);
+// SAFETY: only handed to tasks writing disjoint elements (see by_row_pieces).
 unsafe impl<T> Send for Out<T> {}
 unsafe impl<T> Sync for Out<T> {}
 
 impl<T> Out<T> {
-    /// The pointer (a method, so that closures capture the whole wrapper, not its field).
-    fn at(self, i: usize) -> *mut T {
+    /// The pointer plus i (a method, so that closures capture the whole wrapper).
+    pub fn at(self, i: usize) -> *mut T {
         self.0.wrapping_add(i)
     }
 }
 
-/// [`gemm_to`] with the rows of a and dst in pieces of [`ROW_PIECE`], each a single-threaded
-/// product, in parallel: on the network's tall, narrow products (many points or pixels, few
-/// channels) gemm's own split of the threads ran up to 1.4x slower (docs/BENCHMARKS.md), and
-/// the output is first touched by the thread that writes it. The pieces split m only, so
-/// every element is the same sum as in one product (a test compares with candle's matmul
-/// bit for bit); they are fixed by m, not by the threads.
+/// Runs `piece(r0, rows, par)` over the m rows of a product: once with gemm's own
+/// threading up to [`ROW_PIECE`] rows, else in pieces of ROW_PIECE rows, in parallel, each
+/// single-threaded. On the network's tall, narrow products (many points or pixels, few
+/// channels) gemm's own split of the threads ran up to 1.4x slower (docs/BENCHMARKS.md),
+/// and each piece of the output is first touched by the thread that writes it. The pieces
+/// split m only, so every element is the same sum as in one product (a test compares with
+/// candle's matmul bit for bit); they are fixed by m, not by the threads.
+pub(crate) fn by_row_pieces(m: usize, piece: impl Fn(usize, usize, gemm::Parallelism) + Sync) {
+    use rayon::prelude::*;
+    match m <= ROW_PIECE {
+        true => piece(0, m, gemm_par()),
+        false => (0..m.div_ceil(ROW_PIECE))
+            .into_par_iter()
+            .for_each(|p| piece(p * ROW_PIECE, ROW_PIECE.min(m - p * ROW_PIECE), gemm::Parallelism::None)),
+    }
+}
+
+/// [`gemm_to`] with the rows of a and dst in pieces ([`by_row_pieces`]).
 ///
 /// # Safety
 /// As [`gemm_to`].
@@ -168,18 +180,12 @@ pub(crate) unsafe fn gemm_rows<T: Real>(
     b: Mat<T>,
     (m, n, k): (usize, usize, usize),
 ) {
-    use rayon::prelude::*;
-    if m <= ROW_PIECE {
-        // SAFETY: the caller's contract.
-        return unsafe { gemm_to(dst, rs, acc, a, b, (m, n, k), gemm_par()) };
-    }
     let out = Out(dst);
-    (0..m.div_ceil(ROW_PIECE)).into_par_iter().for_each(|p| {
-        let (r0, rows) = (p * ROW_PIECE, ROW_PIECE.min(m - p * ROW_PIECE));
-        let a = Mat { data: &a.data[r0 * a.rs..], ..a };
-        // SAFETY: rows r0..r0 + rows of dst belong to this task alone; a's rows from r0 on
+    by_row_pieces(m, |r0, rows, par| {
+        let a = Mat { data: &a.data[(r0 * a.rs).min(a.data.len())..], ..a };
+        // SAFETY: rows r0..r0 + rows of dst belong to this piece alone; a's rows from r0 on
         // lie in its slice (it fits m rows), and the rest is the caller's contract.
-        unsafe { gemm_to(out.at(r0 * rs), rs, acc, a, b, (rows, n, k), gemm::Parallelism::None) }
+        unsafe { gemm_to(out.at(r0 * rs), rs, acc, a, b, (rows, n, k), par) }
     });
 }
 
