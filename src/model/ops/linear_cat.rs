@@ -318,10 +318,12 @@ mod tests {
     }
 
     /// Every arrangement of operands and output, against the concatenation it replaces, in
-    /// f32 (values and all three gradients) at gemm-tile-crossing sizes.
+    /// f32 (values and all three gradients) at gemm-tile-crossing sizes, a slot's positions
+    /// in two row pieces.
     #[test]
     fn linear_cat_equals_linear_of_the_concatenation() {
-        let (s, h, w, ca, cb, o) = (2, 9, 13, 19, 33, 21);
+        let (s, h, w, ca, cb, o) = (2, 37, 29, 19, 33, 21);
+        assert!(h * w > crate::model::ops::ROW_PIECE);
         let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
         let wt = f32(uniform(&[o, ca + cb], -1.0, 1.0, 31));
         let (ra, rb) = (f32(uniform(&[s * h * w, ca], -1.0, 1.0, 32)), f32(uniform(&[s * h * w, cb], -1.0, 1.0, 33)));
