@@ -4,7 +4,7 @@
 //! (shared/spec/candle-notes.md 3a). The stride-1, pad-1 3x3 layers, most of the network's
 //! arithmetic, take Winograd's algorithm instead ([`winograd`]).
 
-use super::{fwd2, par_zeroed_with, Kernel2, Mat, Real};
+use super::{fwd2, par_zeroed, par_zeroed_with, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -313,7 +313,9 @@ impl Kernel2 for ConvBwd {
         }
         let w: Vec<T> = self.w.flatten_all()?.to_vec1()?;
         let (nx, nw) = (g.b * g.x_len(), g.co * g.kk());
-        let mut out = vec![T::zero(); nx + nw];
+        // Zeroed by the workers: dX is up to 200 MB at a training batch, a serial memset
+        // on the calling thread while the workers waited.
+        let mut out: Vec<T> = par_zeroed(nx + nw, 1 << 16, |_, _| ());
         let (dx, dw) = out.split_at_mut(nx);
         if g.winograd() {
             winograd::backward(&g, winograd::Tiles::new(&g), self.need, &w, BwdIo { x, dy, dx, dw });
