@@ -201,13 +201,13 @@ mod max_over {
                 scalar(&mut b[n..], None, x, (m, c), nbrs, n);
             }
             Some(a) => {
-                let tag = |j: u32| _mm256_castsi256_ps(_mm256_set1_epi32(tag(j, m) as i32));
+                let lanes = |j: u32| _mm256_castsi256_ps(_mm256_set1_epi32(tag(j, m) as i32));
                 for l in (0..n).step_by(8) {
-                    let (mut bv, mut av) = (load(nbrs[0], l), tag(nbrs[0]));
+                    let (mut bv, mut av) = (load(nbrs[0], l), lanes(nbrs[0]));
                     for &j in &nbrs[1..] {
                         let xv = load(j, l);
                         let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(xv, bv);
-                        (bv, av) = (_mm256_blendv_ps(bv, xv, gt), _mm256_blendv_ps(av, tag(j), gt));
+                        (bv, av) = (_mm256_blendv_ps(bv, xv, gt), _mm256_blendv_ps(av, lanes(j), gt));
                     }
                     // SAFETY: 8 lanes at l < n <= len of b and of a (run's assert).
                     unsafe {
@@ -260,7 +260,7 @@ impl RowRange {
 }
 
 /// An [M, C] gradient scattered in parallel from groups of `k` indices into its rows (a
-/// query's neighbours, or single indices): each of [`BWD_ROW_PARTS`] row ranges gets its
+/// query's neighbours, or single indices): each of (up to) [`BWD_ROW_PARTS`] row ranges gets its
 /// zeroed rows and, in order, the groups with an index there, and `f(range, groups, rows)`
 /// adds those groups' terms that land in the range. So every element sums its terms in the
 /// order of one serial scatter, whatever the threads or the ranges, and a range reads only
@@ -283,11 +283,12 @@ fn scatter_in_row_ranges<T: Real>(
     par_zeroed(m * c, per * c.max(1), |p, d| f(RowRange { first: p * per, rows: d.len() / c.max(1) }, &groups[p], d))
 }
 
-/// Backward of [`GatherMax`] on (g, x): dx[argmax] += g, the argmax found again from the
-/// forward's input x (read in place, queries in parallel). Each of a fixed number of row
-/// ranges of dx then takes the terms that land in it, in query order, so that every element
-/// sums its terms in the order of one serial scatter. (Bands of channels instead, each over
-/// all queries, multiplied the random reads of x: slower once x outgrows the cache.)
+/// Backward of [`GatherMax`] on (g, x): dx[argmax] += g. Each row range of dx
+/// ([`scatter_in_row_ranges`]) finds the argmax again, from the forward's input x read in
+/// place, for each query with a neighbour in the range, and adds the terms that land there,
+/// in query order, so that every element sums its terms in the order of one serial
+/// scatter. (Bands of channels instead, each over all queries, multiplied the random reads
+/// of x: slower once x outgrows the cache.)
 struct GatherMaxBwd(GatherMax);
 
 impl Kernel2 for GatherMaxBwd {

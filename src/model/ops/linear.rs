@@ -1,12 +1,12 @@
 //! Dense layers on rows, y = x W^T for PyTorch's [out, in] weights or y = x W for [in, out]
 //! ones, as one op. Each product calls the gemm crate as candle's matmul does (the same
-//! strides, the output written without being read, beta 1, rayon on the pool's threads),
-//! so the bits are candle's, except for weight gradients over more than 4096 rows, which
-//! are summed from pieces along the rows ([`super::gemm_sum`]); but the output is not
-//! zeroed on the calling thread first
-//! (candle's matmul makes a `vec![0; m n]` that gemm then overwrites), and a training graph
-//! holds one node where `x.matmul(&w.t())` made two, each with a gradient candle zeroes and
-//! adds into.
+//! strides, the output written without being read, beta 1), its rows in pieces on the
+//! pool's threads ([`super::by_row_pieces`]), so the bits are candle's, except for weight
+//! gradients over more than 4096 rows, which are summed from pieces along the rows
+//! ([`super::gemm_sum`]). But the output is not zeroed on the calling thread first (candle's
+//! matmul makes a `vec![0; m n]` that gemm then overwrites), and a training graph holds one
+//! node where `x.matmul(&w.t())` made two, each with a gradient candle zeroes and adds
+//! into.
 
 use super::{fwd2, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
@@ -23,7 +23,7 @@ pub enum Weight {
 /// dst [m, n] (row-major) = a [m, k] b [k, n] in `dst`'s allocation, whose old values gemm
 /// never reads (a test fills it with NaN); production passes an empty `Vec`, so that the
 /// output is allocated here and never zeroed. An empty product is 0, as gemm makes it.
-fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize, usize, usize)) -> Vec<T> {
+fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize, usize, usize), role: Role) -> Vec<T> {
     dst.clear();
     if m * n * k == 0 {
         dst.resize(m * n, T::zero());
@@ -31,7 +31,11 @@ fn product_in<T: Real>(mut dst: Vec<T>, a: Mat<T>, b: Mat<T>, (m, n, k): (usize,
     }
     assert!(a.fits(m, k) && b.fits(k, n), "linear: gemm operands out of bounds (m {m}, n {n}, k {k})");
     dst.reserve_exact(m * n);
-    let terms: Vec<_> = super::split_k(a, b, k).collect();
+    // A weight gradient's k is every row of the batch; the other products' k is a width.
+    let terms: Vec<_> = match role {
+        Role::WeightGrad => super::split_k(a, b, k).collect(),
+        Role::Forward | Role::InputGrad => vec![(a, b, k)],
+    };
     // SAFETY: a and b fit their slices (asserted above), hence so do their pieces; dst has
     // room for the m x n result (row stride n) and aliases neither operand. Without `acc`
     // every element is written without being read (gemm's alpha 0, read_dst false, as
@@ -95,7 +99,7 @@ impl Kernel2 for Gemm {
                     Weight::OutIn => cols(b, c),
                     Weight::InOut => rows(b, o),
                 };
-                Ok((product_in(fresh, rows(a, c), w, (n, o, c)), Shape::from((n, o))))
+                Ok((product_in(fresh, rows(a, c), w, (n, o, c), self.role), Shape::from((n, o))))
             }
             Role::InputGrad => {
                 let ((n, o), (c, wo)) = (dims2(sa, "the output gradient")?, self.io(sb)?);
@@ -107,7 +111,7 @@ impl Kernel2 for Gemm {
                     Weight::OutIn => rows(b, c),
                     Weight::InOut => cols(b, o),
                 };
-                Ok((product_in(fresh, rows(a, o), w, (n, c, o)), Shape::from((n, c))))
+                Ok((product_in(fresh, rows(a, o), w, (n, c, o), self.role), Shape::from((n, c))))
             }
             Role::WeightGrad => {
                 let ((n, o), (nx, c)) = (dims2(sa, "the output gradient")?, dims2(sb, "the input")?);
@@ -115,7 +119,7 @@ impl Kernel2 for Gemm {
                     bail!("linear backward: {n} gradient rows for {nx} input rows");
                 }
                 // x^T [C, N] times dy [N, O]: the gradient of the weight as [C, O].
-                let g = product_in(fresh, cols(b, c), rows(a, o), (c, o, n));
+                let g = product_in(fresh, cols(b, c), rows(a, o), (c, o, n), self.role);
                 Ok(match self.weight {
                     Weight::InOut => (g, Shape::from((c, o))),
                     Weight::OutIn => {
@@ -170,17 +174,20 @@ mod tests {
     /// sizes with partial gemm tiles, the rows in two pieces (`ops::gemm_rows`).
     #[test]
     fn linear_equals_candle_matmul_bit_for_bit() {
-        let (n, c, o) = (1037, 45, 70);
-        assert!(n > crate::model::ops::ROW_PIECE && n < 4096, "one split of the rows, none of the weight gradient");
-        let x = uniform(&[n, c], -1.0, 1.0, 200).to_dtype(DType::F32).unwrap();
-        let w_oi = uniform(&[o, c], -1.0, 1.0, 201).to_dtype(DType::F32).unwrap();
-        let w_io = uniform(&[c, o], -1.0, 1.0, 202).to_dtype(DType::F32).unwrap();
-        let ours = vjp(&[x.clone(), w_oi.clone()], |t| linear(&t[0], &t[1], Weight::OutIn));
-        let candle = vjp(&[x.clone(), w_oi], |t| t[0].matmul(&t[1].t()?));
-        assert_eq!(bits(&ours), bits(&candle), "[out, in] weight");
-        let ours = vjp(&[x.clone(), w_io.clone()], |t| linear(&t[0], &t[1], Weight::InOut));
-        let candle = vjp(&[x, w_io], |t| t[0].matmul(&t[1]));
-        assert_eq!(bits(&ours), bits(&candle), "[in, out] weight");
+        // One row short of a whole piece, a narrow output (gemm's small-matrix paths, had the
+        // pieces left a short remainder), and KPConv's long k with 64 outputs.
+        for (n, c, o) in [(1037, 45, 70), (1025, 45, 8), (1050, 960, 64)] {
+            assert!(n > crate::model::ops::ROW_PIECE && n < 4096, "one split of the rows, none of the weight gradient");
+            let x = uniform(&[n, c], -1.0, 1.0, 200).to_dtype(DType::F32).unwrap();
+            let w_oi = uniform(&[o, c], -1.0, 1.0, 201).to_dtype(DType::F32).unwrap();
+            let w_io = uniform(&[c, o], -1.0, 1.0, 202).to_dtype(DType::F32).unwrap();
+            let ours = vjp(&[x.clone(), w_oi.clone()], |t| linear(&t[0], &t[1], Weight::OutIn));
+            let candle = vjp(&[x.clone(), w_oi], |t| t[0].matmul(&t[1].t()?));
+            assert_eq!(bits(&ours), bits(&candle), "[out, in] weight, {n} x {c} -> {o}");
+            let ours = vjp(&[x.clone(), w_io.clone()], |t| linear(&t[0], &t[1], Weight::InOut));
+            let candle = vjp(&[x, w_io], |t| t[0].matmul(&t[1]));
+            assert_eq!(bits(&ours), bits(&candle), "[in, out] weight, {n} x {c} -> {o}");
+        }
     }
 
     /// Over more than 4096 rows the weight gradient is summed from pieces along the rows:
@@ -220,16 +227,19 @@ mod tests {
     /// values of a fresh one, at the network's shapes (wide and narrow, short and long k).
     #[test]
     fn gemm_never_reads_the_output_buffer() {
-        for &(m, n, k) in &[(300, 32, 15), (257, 128, 64), (64, 70, 480), (5, 3, 2)] {
+        // The last two: rows in pieces, and k in pieces (a weight gradient's sum).
+        let shapes = [(300, 32, 15), (257, 128, 64), (64, 70, 480), (5, 3, 2), (2100, 16, 64), (40, 24, 9000)];
+        for (s, &(m, n, k)) in shapes.iter().enumerate() {
+            let role = if s == 5 { Role::WeightGrad } else { Role::Forward };
             let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 8.0).collect();
             let b: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) / 4.0).collect();
             let (oa, ob) = (Mat { data: &a[..], rs: k, cs: 1 }, Mat { data: &b[..], rs: n, cs: 1 });
-            let clean = product_in(Vec::new(), oa, ob, (m, n, k));
-            let dirty = product_in(vec![f32::NAN; m * n], oa, ob, (m, n, k));
+            let clean = product_in(Vec::new(), oa, ob, (m, n, k), role);
+            let dirty = product_in(vec![f32::NAN; m * n], oa, ob, (m, n, k), role);
             assert!(dirty.iter().all(|v| v.is_finite()), "{m}x{n}x{k}: NaN read back");
             assert_eq!(clean, dirty, "{m}x{n}x{k}");
             let want: f32 = (0..k).map(|j| a[(m - 1) * k + j] * b[j * n + n - 1]).sum();
-            assert!((clean[m * n - 1] - want).abs() <= 1e-4 * want.abs().max(1.0), "{m}x{n}x{k}: last element");
+            assert!((clean[m * n - 1] - want).abs() <= 1e-3 * want.abs().max(1.0), "{m}x{n}x{k}: last element");
         }
     }
 

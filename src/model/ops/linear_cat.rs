@@ -141,7 +141,7 @@ unsafe fn product_to<T: Real>(
             // The transposed block's columns r0.. are rows r0.. of the product.
             let out = super::Out(dst);
             super::by_row_pieces(m, |r0, rows, par| {
-                let l = Mat { data: &l.data[(r0 * l.rs).min(l.data.len())..], ..l };
+                let l = l.skip(r0 * l.rs);
                 // SAFETY: the caller's contract; each piece writes only its own columns.
                 unsafe { super::gemm_to(out.at(r0), m, acc, r.t(), l.t(), (n, rows, k), par) }
             });

@@ -75,10 +75,15 @@ pub(crate) struct Mat<'a, T> {
     pub cs: usize,
 }
 
-impl<T> Mat<'_, T> {
+impl<'a, T> Mat<'a, T> {
     /// Whether a non-empty rows x cols matrix lies inside the slice.
     pub fn fits(&self, rows: usize, cols: usize) -> bool {
         rows > 0 && cols > 0 && (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+
+    /// The matrix from element `off` of its slice on (a sub-block's first element).
+    pub fn skip(self, off: usize) -> Mat<'a, T> {
+        Mat { data: &self.data[off..], rs: self.rs, cs: self.cs }
     }
 }
 
@@ -141,8 +146,8 @@ pub(crate) const ROW_PIECE: usize = 1024;
 #[derive(Clone, Copy)]
 pub(crate) struct Out<T>(pub *mut T);
 // SAFETY: only handed to tasks writing disjoint elements (see by_row_pieces).
-unsafe impl<T> Send for Out<T> {}
-unsafe impl<T> Sync for Out<T> {}
+unsafe impl<T: Send + Sync> Send for Out<T> {}
+unsafe impl<T: Send + Sync> Sync for Out<T> {}
 
 impl<T> Out<T> {
     /// The pointer plus i (a method, so that closures capture the whole wrapper).
@@ -152,19 +157,24 @@ impl<T> Out<T> {
 }
 
 /// Runs `piece(r0, rows, par)` over the m rows of a product: once with gemm's own
-/// threading up to [`ROW_PIECE`] rows, else in pieces of ROW_PIECE rows, in parallel, each
-/// single-threaded. On the network's tall, narrow products (many points or pixels, few
-/// channels) gemm's own split of the threads ran up to 1.4x slower (docs/BENCHMARKS.md),
-/// and each piece of the output is first touched by the thread that writes it. The pieces
-/// split m only, so every element is the same sum as in one product (a test compares with
-/// candle's matmul bit for bit); they are fixed by m, not by the threads.
+/// threading up to [`ROW_PIECE`] rows, else in m / ROW_PIECE (rounded up) pieces of equal
+/// size to a row, in parallel, each single-threaded. On the network's tall, narrow products
+/// (many points or pixels, few channels) gemm's own split of the threads ran up to 1.4x
+/// slower (docs/BENCHMARKS.md), and each piece of the output is first touched by the
+/// thread that writes it. The pieces split m only and hold at least ROW_PIECE / 2 rows, so
+/// gemm takes its blocked path for each, whose blocking of k follows k alone: every element
+/// is the same sum as in one product (tests compare with candle's matmul bit for bit, a
+/// short remainder would have taken gemm's small-matrix paths). They follow m, not the
+/// threads.
 pub(crate) fn by_row_pieces(m: usize, piece: impl Fn(usize, usize, gemm::Parallelism) + Sync) {
     use rayon::prelude::*;
-    match m <= ROW_PIECE {
+    let p = m.div_ceil(ROW_PIECE);
+    match p <= 1 {
         true => piece(0, m, gemm_par()),
-        false => (0..m.div_ceil(ROW_PIECE))
-            .into_par_iter()
-            .for_each(|p| piece(p * ROW_PIECE, ROW_PIECE.min(m - p * ROW_PIECE), gemm::Parallelism::None)),
+        false => (0..p).into_par_iter().for_each(|i| {
+            let (r0, r1) = (i * m / p, (i + 1) * m / p);
+            piece(r0, r1 - r0, gemm::Parallelism::None)
+        }),
     }
 }
 
@@ -182,15 +192,15 @@ pub(crate) unsafe fn gemm_rows<T: Real>(
 ) {
     let out = Out(dst);
     by_row_pieces(m, |r0, rows, par| {
-        let a = Mat { data: &a.data[(r0 * a.rs).min(a.data.len())..], ..a };
+        let a = a.skip(r0 * a.rs);
         // SAFETY: rows r0..r0 + rows of dst belong to this piece alone; a's rows from r0 on
         // lie in its slice (it fits m rows), and the rest is the caller's contract.
         unsafe { gemm_to(out.at(r0 * rs), rs, acc, a, b, (rows, n, k), par) }
     });
 }
 
-/// Length along k of each piece of [`gemm_sum`]'s products: a piece's operands stay in
-/// L2, and a weight gradient over all of a batch's rows has dozens of pieces for the threads.
+/// Length along k of each piece of [`gemm_sum`]'s products: a weight gradient over all of
+/// a batch's rows has dozens of pieces for the threads, each of them small.
 const K_PIECE: usize = 4096;
 
 /// One product a [m, k] b [k, n] of a [`gemm_sum`].
@@ -198,10 +208,7 @@ pub(crate) type Term<'a, T> = (Mat<'a, T>, Mat<'a, T>, usize);
 
 /// Pieces of at most [`K_PIECE`] along k of the product a [m, k] b [k, n].
 pub(crate) fn split_k<'a, T: Copy>(a: Mat<'a, T>, b: Mat<'a, T>, k: usize) -> impl Iterator<Item = Term<'a, T>> {
-    (0..k).step_by(K_PIECE).map(move |k0| {
-        let at = |m: Mat<'a, T>, off: usize| Mat { data: &m.data[off.min(m.data.len())..], ..m };
-        (at(a, k0 * a.cs), at(b, k0 * b.rs), K_PIECE.min(k - k0))
-    })
+    (0..k).step_by(K_PIECE).map(move |k0| (a.skip(k0 * a.cs), b.skip(k0 * b.rs), K_PIECE.min(k - k0)))
 }
 
 /// dst [m, n] (row stride `rs`, unit column stride) = the sum of the products `terms`, plus
@@ -214,6 +221,7 @@ pub(crate) fn split_k<'a, T: Copy>(a: Mat<'a, T>, b: Mat<'a, T>, k: usize) -> im
 /// As [`gemm_to`] for every term.
 pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms: &[Term<T>], (m, n): (usize, usize)) {
     use rayon::prelude::*;
+    assert!(!terms.is_empty(), "gemm_sum: no products");
     if let [(a, b, k)] = terms {
         // SAFETY: the caller's contract.
         return unsafe { gemm_rows(dst, rs, acc, *a, *b, (m, n, *k)) };
@@ -232,15 +240,18 @@ pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms:
         })
         .collect();
     for r in 0..m {
-        // SAFETY: row r of dst holds n elements at r rs (the caller's contract), initialised
-        // where `acc` reads them.
-        let row = unsafe { std::slice::from_raw_parts_mut(dst.add(r * rs), n) };
-        for (t, part) in parts.iter().enumerate() {
-            let src = &part[r * n..(r + 1) * n];
-            match t == 0 && !acc {
-                true => row.copy_from_slice(src),
-                false => row.iter_mut().zip(src).for_each(|(d, &v)| *d = *d + v),
+        // SAFETY: row r of dst holds n elements at r rs (the caller's contract); without
+        // `acc` they may be uninitialised, so the first part is copied in before the row is
+        // read or borrowed.
+        let row = unsafe {
+            let d = dst.add(r * rs);
+            if !acc {
+                std::ptr::copy_nonoverlapping(parts[0][r * n..].as_ptr(), d, n);
             }
+            std::slice::from_raw_parts_mut(d, n)
+        };
+        for part in &parts[usize::from(!acc)..] {
+            row.iter_mut().zip(&part[r * n..(r + 1) * n]).for_each(|(d, &v)| *d = *d + v);
         }
     }
 }
