@@ -228,9 +228,16 @@ mod tests {
     #[test]
     fn gemm_never_reads_the_output_buffer() {
         // The last two: rows in pieces, and k in pieces (a weight gradient's sum).
-        let shapes = [(300, 32, 15), (257, 128, 64), (64, 70, 480), (5, 3, 2), (2100, 16, 64), (40, 24, 9000)];
-        for (s, &(m, n, k)) in shapes.iter().enumerate() {
-            let role = if s == 5 { Role::WeightGrad } else { Role::Forward };
+        let (fwd, wgrad) = (Role::Forward, Role::WeightGrad);
+        let shapes = [
+            (300, 32, 15, fwd),
+            (257, 128, 64, fwd),
+            (64, 70, 480, fwd),
+            (5, 3, 2, fwd),
+            (2100, 16, 64, fwd),
+            (40, 24, 9000, wgrad),
+        ];
+        for (m, n, k, role) in shapes {
             let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 8.0).collect();
             let b: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) / 4.0).collect();
             let (oa, ob) = (Mat { data: &a[..], rs: k, cs: 1 }, Mat { data: &b[..], rs: n, cs: 1 });
@@ -238,8 +245,8 @@ mod tests {
             let dirty = product_in(vec![f32::NAN; m * n], oa, ob, (m, n, k), role);
             assert!(dirty.iter().all(|v| v.is_finite()), "{m}x{n}x{k}: NaN read back");
             assert_eq!(clean, dirty, "{m}x{n}x{k}");
-            let want: f32 = (0..k).map(|j| a[(m - 1) * k + j] * b[j * n + n - 1]).sum();
-            assert!((clean[m * n - 1] - want).abs() <= 1e-3 * want.abs().max(1.0), "{m}x{n}x{k}: last element");
+            let want: f64 = (0..k).map(|j| a[(m - 1) * k + j] as f64 * b[j * n + n - 1] as f64).sum();
+            assert!((clean[m * n - 1] as f64 - want).abs() <= 1e-4 * want.abs().max(1.0), "{m}x{n}x{k}: last element");
         }
     }
 

@@ -7,7 +7,7 @@
 //! central differences (`gradcheck`).
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, Layout, Result, Shape, WithDType};
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Shape, WithDType};
 
 /// The float types the kernels run on.
 pub trait Real: WithDType + num_traits::Float + std::iter::Sum {}
@@ -256,11 +256,30 @@ pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms:
     }
 }
 
+/// The float type that all of a kernel's arguments share: f32 or f64, else an error.
+fn float_of(args: &[&CpuStorage]) -> Result<DType> {
+    let d = args[0].dtype();
+    match d {
+        DType::F32 | DType::F64 if args.iter().all(|s| s.dtype() == d) => Ok(d),
+        _ => bail!(
+            "custom op: arguments must all be f32 or all f64, got {:?}",
+            args.iter().map(|s| s.dtype()).collect::<Vec<_>>()
+        ),
+    }
+}
+
+/// A kernel's values as the storage of its output.
+fn owned<T: Real>((v, shape): (Vec<T>, Shape)) -> (CpuStorage, Shape) {
+    (T::to_cpu_storage_owned(v), shape)
+}
+
 pub(crate) fn fwd1<K: Kernel1>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-    match s {
-        CpuStorage::F32(_) => k.run(slice::<f32>(s, l)?, l.shape()).map(|(v, sh)| (CpuStorage::F32(v), sh)),
-        CpuStorage::F64(_) => k.run(slice::<f64>(s, l)?, l.shape()).map(|(v, sh)| (CpuStorage::F64(v), sh)),
-        _ => bail!("custom op: only f32 and f64 are supported, got {:?}", s.dtype()),
+    fn go<K: Kernel1, T: Real>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        k.run(slice::<T>(s, l)?, l.shape()).map(owned)
+    }
+    match float_of(&[s])? {
+        DType::F32 => go::<K, f32>(k, s, l),
+        _ => go::<K, f64>(k, s, l),
     }
 }
 
@@ -271,35 +290,26 @@ pub(crate) fn fwd2<K: Kernel2>(
     s2: &CpuStorage,
     l2: &Layout,
 ) -> Result<(CpuStorage, Shape)> {
-    match (s1, s2) {
-        (CpuStorage::F32(_), CpuStorage::F32(_)) => k
-            .run(slice::<f32>(s1, l1)?, l1.shape(), slice::<f32>(s2, l2)?, l2.shape())
-            .map(|(v, sh)| (CpuStorage::F32(v), sh)),
-        (CpuStorage::F64(_), CpuStorage::F64(_)) => k
-            .run(slice::<f64>(s1, l1)?, l1.shape(), slice::<f64>(s2, l2)?, l2.shape())
-            .map(|(v, sh)| (CpuStorage::F64(v), sh)),
-        _ => bail!("custom op: arguments must both be f32 or both f64, got {:?}/{:?}", s1.dtype(), s2.dtype()),
+    fn go<K: Kernel2, T: Real>(
+        k: &K,
+        [(s1, l1), (s2, l2)]: [(&CpuStorage, &Layout); 2],
+    ) -> Result<(CpuStorage, Shape)> {
+        k.run(slice::<T>(s1, l1)?, l1.shape(), slice::<T>(s2, l2)?, l2.shape()).map(owned)
+    }
+    match float_of(&[s1, s2])? {
+        DType::F32 => go::<K, f32>(k, [(s1, l1), (s2, l2)]),
+        _ => go::<K, f64>(k, [(s1, l1), (s2, l2)]),
     }
 }
 
 pub(crate) fn fwd3<K: Kernel3>(k: &K, args: [(&CpuStorage, &Layout); 3]) -> Result<(CpuStorage, Shape)> {
-    let [(s1, l1), (s2, l2), (s3, l3)] = args;
-    match (s1, s2, s3) {
-        (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => k
-            .run(
-                (slice::<f32>(s1, l1)?, l1.shape()),
-                (slice::<f32>(s2, l2)?, l2.shape()),
-                (slice::<f32>(s3, l3)?, l3.shape()),
-            )
-            .map(|(v, sh)| (CpuStorage::F32(v), sh)),
-        (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => k
-            .run(
-                (slice::<f64>(s1, l1)?, l1.shape()),
-                (slice::<f64>(s2, l2)?, l2.shape()),
-                (slice::<f64>(s3, l3)?, l3.shape()),
-            )
-            .map(|(v, sh)| (CpuStorage::F64(v), sh)),
-        _ => bail!("custom op: arguments must all be f32 or all f64, got {:?}", [s1.dtype(), s2.dtype(), s3.dtype()]),
+    fn go<K: Kernel3, T: Real>(k: &K, args: [(&CpuStorage, &Layout); 3]) -> Result<(CpuStorage, Shape)> {
+        let arg = |i: usize| -> Result<(&[T], &Shape)> { Ok((slice::<T>(args[i].0, args[i].1)?, args[i].1.shape())) };
+        k.run(arg(0)?, arg(1)?, arg(2)?).map(owned)
+    }
+    match float_of(&args.map(|a| a.0))? {
+        DType::F32 => go::<K, f32>(k, args),
+        _ => go::<K, f64>(k, args),
     }
 }
 
