@@ -1,6 +1,7 @@
 //! The binary's global allocator: mimalloc (with [`retain_freed_memory`]) under counters of
 //! live and peak heap bytes, so that the benchmarks can say where a step's memory goes. The
-//! counters cost two relaxed atomic adds per allocation.
+//! counters cost two relaxed atomic adds per allocation. Large zeroed blocks can come from
+//! the kernel's zero pages instead ([`with_zero_pages`]).
 
 use std::alloc::{GlobalAlloc, Layout};
 
@@ -27,17 +28,41 @@ unsafe impl GlobalAlloc for Counting {
         p
     }
     unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        let p = unsafe { Inner.alloc_zeroed(l) };
+        let mapped = if zero_pages::wanted(l) { zero_pages::map(l.size()) } else { None };
+        // SAFETY: the caller's contract.
+        let p = mapped.unwrap_or_else(|| unsafe { Inner.alloc_zeroed(l) });
         if !p.is_null() {
             grew(l.size());
         }
         p
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { Inner.dealloc(p, l) };
+        // SAFETY: p is live with layout l, made by whichever allocator the table names.
+        match zero_pages::slot(p, l.size()) {
+            Some(slot) => unsafe {
+                zero_pages::release(slot);
+                zero_pages::unmap(p, l.size())
+            },
+            None => unsafe { Inner.dealloc(p, l) },
+        }
         LIVE.fetch_sub(l.size(), Relaxed);
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
+        if let Some(slot) = zero_pages::slot(p, l.size()) {
+            // A mapping of ours moves into mimalloc.
+            // SAFETY: the new size with l's alignment is a valid layout (GlobalAlloc's contract).
+            let q = unsafe { self.alloc(Layout::from_size_align_unchecked(new, l.align())) };
+            if !q.is_null() {
+                zero_pages::release(slot);
+                // SAFETY: both blocks hold the smaller size and are distinct; p is dead after.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(p, q, l.size().min(new));
+                    zero_pages::unmap(p, l.size());
+                }
+                LIVE.fetch_sub(l.size(), Relaxed);
+            }
+            return q;
+        }
         let q = unsafe { Inner.realloc(p, l, new) };
         if !q.is_null() {
             LIVE.fetch_sub(l.size(), Relaxed);
@@ -45,6 +70,124 @@ unsafe impl GlobalAlloc for Counting {
         }
         q
     }
+}
+
+/// Large zeroed blocks as fresh anonymous mappings with transparent huge pages, on threads
+/// inside [`with_zero_pages`]. candle's backward accumulates each gradient into a new
+/// `zeros_like` and adds to it (about 9 GB per training step): from mimalloc's retained
+/// memory every one is a memset, while untouched anonymous memory reads as the kernel's
+/// huge zero page, which stays in cache, so neither the memset nor the add's reads of the
+/// zeros go to DRAM. A block that is written instead takes page faults that cost about what
+/// the memset did, or more: our kernels' scratch, hence the opt-in per thread.
+mod zero_pages {
+    use std::alloc::Layout;
+    use std::cell::Cell;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::Relaxed};
+
+    /// Smallest block mapped: two huge pages.
+    pub const MIN: usize = 4 << 20;
+    const HUGE: usize = 2 << 20;
+    /// Mappings live at once; beyond, blocks come from mimalloc.
+    const SLOTS: usize = 4096;
+
+    /// Whether the kernel has transparent huge pages (set by `retain_freed_memory`).
+    pub static AVAILABLE: AtomicBool = AtomicBool::new(false);
+    static LIVE: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
+    /// Slots in use, so that frees skip the scan while there are none.
+    static USED: AtomicUsize = AtomicUsize::new(0);
+
+    thread_local! {
+        pub static HERE: Cell<bool> = const { Cell::new(false) };
+    }
+
+    pub fn wanted(l: Layout) -> bool {
+        l.size() >= MIN && l.align() <= HUGE && AVAILABLE.load(Relaxed) && HERE.with(Cell::get)
+    }
+
+    fn span(size: usize) -> usize {
+        size.next_multiple_of(HUGE)
+    }
+
+    /// A zeroed mapping of `size` bytes aligned to a huge page, or None.
+    pub fn map(size: usize) -> Option<*mut u8> {
+        let len = span(size);
+        // SAFETY: a fresh private anonymous mapping, trimmed to an aligned part of itself.
+        unsafe {
+            let raw = libc::mmap(
+                std::ptr::null_mut(),
+                len + HUGE,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            );
+            if raw == libc::MAP_FAILED {
+                return None;
+            }
+            let base = raw as usize;
+            let p = base.next_multiple_of(HUGE);
+            if p > base {
+                libc::munmap(raw, p - base);
+            }
+            libc::munmap((p + len) as *mut libc::c_void, base + HUGE - p);
+            // Advice only: without it the zeros are 4 KB pages, still correct.
+            #[cfg(target_os = "linux")]
+            libc::madvise(p as *mut libc::c_void, len, libc::MADV_HUGEPAGE);
+            let p = p as *mut u8;
+            if put(p) {
+                return Some(p);
+            }
+            libc::munmap(p as *mut libc::c_void, len);
+            None
+        }
+    }
+
+    /// Records p as a mapping; false when the table is full. Loads before the exchanges, so
+    /// that a scan costs plain reads.
+    fn put(p: *mut u8) -> bool {
+        USED.fetch_add(1, Relaxed);
+        let put =
+            LIVE.iter().any(|s| s.load(Relaxed) == 0 && s.compare_exchange(0, p as usize, Relaxed, Relaxed).is_ok());
+        if !put {
+            USED.fetch_sub(1, Relaxed);
+        }
+        put
+    }
+
+    /// Clears a slot found by [`slot`].
+    pub fn release(s: &AtomicUsize) {
+        s.store(0, Relaxed);
+        USED.fetch_sub(1, Relaxed);
+    }
+
+    /// The table's slot of p (a block of `size` bytes) if p is a mapping. Only p's owner
+    /// frees it, so the slot stays p's until the owner clears it.
+    pub fn slot(p: *mut u8, size: usize) -> Option<&'static AtomicUsize> {
+        let p = p as usize;
+        (size >= MIN && USED.load(Relaxed) > 0).then(|| LIVE.iter().find(|s| s.load(Relaxed) == p)).flatten()
+    }
+
+    /// # Safety
+    /// p must be a block of `size` bytes from [`map`], no longer used, its slot cleared.
+    pub unsafe fn unmap(p: *mut u8, size: usize) {
+        // SAFETY: the caller's contract.
+        unsafe { libc::munmap(p as *mut libc::c_void, span(size)) };
+    }
+}
+
+/// Runs f with this thread's large zeroed allocations (4 MB and up) taken from the kernel's
+/// zero pages (`on`) or from mimalloc, as they were before. For code that reads most of the
+/// zeros it asks for, such as candle's backward pass; kernels that write zeroed scratch run
+/// inside `with_zero_pages(false, ..)`. Without transparent huge pages it changes nothing.
+pub fn with_zero_pages<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            zero_pages::HERE.with(|h| h.set(self.0));
+        }
+    }
+    let _restore = Restore(zero_pages::HERE.with(|h| h.replace(on)));
+    f()
 }
 
 /// Heap bytes allocated and not yet freed (0 when the counting allocator is not installed).
@@ -68,14 +211,58 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 /// Keeps freed memory in the process: prepare allocates and frees several MB per frame, the
 /// network tens of MB per tensor, and handing them back to the kernel each time cost ~10 %
 /// of prepare's CPU and ~20 % of a forward pass in page faults and zeroing. Peak RSS then
-/// stays the heap's peak.
+/// stays the heap's peak. Also notes whether [`with_zero_pages`] can work here.
 pub fn retain_freed_memory() {
     // SAFETY: sets an allocator option; mimalloc reads it when it next purges.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    let thp = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled").unwrap_or_default();
+    zero_pages::AVAILABLE.store(thp.contains("[always]") || thp.contains("[madvise]"), Relaxed);
 }
 
 #[cfg(test)]
 mod tests {
+    use super::{with_zero_pages, zero_pages, Counting};
+    use std::alloc::{GlobalAlloc, Layout};
+
+    /// A large zeroed block is a mapping inside `with_zero_pages(true, ..)` only (a nested
+    /// `false`, as the kernels use, wins), holds zeros, keeps its contents through a realloc
+    /// into mimalloc and leaves the table when freed; small blocks never map.
+    #[test]
+    fn large_zeroed_blocks_map_zero_pages_only_where_asked() {
+        zero_pages::AVAILABLE.store(true, std::sync::atomic::Ordering::Relaxed);
+        let (a, big, small) = (Counting, Layout::from_size_align(5 << 20, 64).unwrap(), Layout::new::<[u8; 4096]>());
+        let mapped = |p: *mut u8, l: Layout| zero_pages::slot(p, l.size()).is_some();
+        // SAFETY: blocks are used within their layouts and freed once with them.
+        unsafe {
+            let outside = a.alloc_zeroed(big);
+            let inside = with_zero_pages(true, || a.alloc_zeroed(big));
+            let in_kernel = with_zero_pages(true, || with_zero_pages(false, || a.alloc_zeroed(big)));
+            let tiny = with_zero_pages(true, || a.alloc_zeroed(small));
+            assert!(!mapped(outside, big) && mapped(inside, big) && !mapped(in_kernel, big) && !mapped(tiny, small));
+            assert_eq!(inside as usize % (2 << 20), 0, "a mapping starts on a huge page");
+            let block = std::slice::from_raw_parts_mut(inside, big.size());
+            assert!(block.iter().all(|&b| b == 0));
+            for (i, b) in block.iter_mut().enumerate() {
+                *b = (i % 251) as u8;
+            }
+            let grown = Layout::from_size_align(7 << 20, 64).unwrap();
+            let moved = a.realloc(inside, big, grown.size());
+            assert!(!moved.is_null() && !mapped(moved, grown));
+            let kept = std::slice::from_raw_parts(moved, big.size());
+            assert!(kept.iter().enumerate().all(|(i, &b)| b == (i % 251) as u8), "realloc lost the contents");
+            let again = with_zero_pages(true, || a.alloc_zeroed(big));
+            assert!(mapped(again, big));
+            a.dealloc(again, big);
+            assert!(!mapped(again, big), "a freed mapping is still in the table");
+            for (p, l) in [(outside, big), (moved, grown), (in_kernel, big), (tiny, small)] {
+                a.dealloc(p, l);
+            }
+        }
+        // The scope is restored when its closure panics.
+        let _ = std::panic::catch_unwind(|| with_zero_pages(true, || panic!("inside")));
+        assert!(!zero_pages::HERE.with(std::cell::Cell::get));
+    }
+
     #[test]
     fn the_purge_delay_option_is_the_one_set() {
         use libmimalloc_sys::{mi_option_get, mi_option_t};

@@ -215,6 +215,12 @@ fn match_all(
         .collect()
 }
 
+/// The gradients of `loss`, the accumulators of candle's backward (zeros, then added to)
+/// from zero pages (`alloc::with_zero_pages`).
+fn backward(loss: &Tensor) -> candle_core::Result<candle_core::backprop::GradStore> {
+    crate::alloc::with_zero_pages(true, || loss.backward())
+}
+
 /// `bench train`: one training step on a synthetic batch of `batch` pairs of 128x128 views,
 /// forward (network + matching + RANSAC + renders + loss) and backward timed apart.
 pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
@@ -239,7 +245,7 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         let f = t.elapsed().as_secs_f64();
         let kept = crate::alloc::live().saturating_sub(base);
         let t = Instant::now();
-        loss.backward().map_err(|e| candle(e, "backward"))?;
+        backward(&loss).map_err(|e| candle(e, "backward"))?;
         if step > 0 {
             fwd.push(f);
             bwd.push(t.elapsed().as_secs_f64());
@@ -370,7 +376,7 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
         let ctx = Ctx::training();
         let t = Instant::now();
         let (loss, terms) = tr.loss(&pairs, &ctx, cfg.seed, s)?;
-        let grads = loss.backward().map_err(|e| candle(e, &format!("backward at step {s}")))?;
+        let grads = backward(&loss).map_err(|e| candle(e, &format!("backward at step {s}")))?;
         let vars = params.vars();
         adam.update(&vars, &grads).map_err(|e| candle(e, &format!("Adam at step {s}")))?;
         for (name, value) in ctx.bn_updates.borrow().iter() {

@@ -273,14 +273,20 @@ fn owned<T: Real>((v, shape): (Vec<T>, Shape)) -> (CpuStorage, Shape) {
     (T::to_cpu_storage_owned(v), shape)
 }
 
+/// Runs a kernel with large zeroed allocations from mimalloc: kernels write their zeroed
+/// scratch, for which zero pages would be page faults (`alloc::with_zero_pages`).
+fn kernel<R>(f: impl FnOnce() -> R) -> R {
+    crate::alloc::with_zero_pages(false, f)
+}
+
 pub(crate) fn fwd1<K: Kernel1>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
     fn go<K: Kernel1, T: Real>(k: &K, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         k.run(slice::<T>(s, l)?, l.shape()).map(owned)
     }
-    match float_of(&[s])? {
+    kernel(|| match float_of(&[s])? {
         DType::F32 => go::<K, f32>(k, s, l),
         _ => go::<K, f64>(k, s, l),
-    }
+    })
 }
 
 pub(crate) fn fwd2<K: Kernel2>(
@@ -296,10 +302,10 @@ pub(crate) fn fwd2<K: Kernel2>(
     ) -> Result<(CpuStorage, Shape)> {
         k.run(slice::<T>(s1, l1)?, l1.shape(), slice::<T>(s2, l2)?, l2.shape()).map(owned)
     }
-    match float_of(&[s1, s2])? {
+    kernel(|| match float_of(&[s1, s2])? {
         DType::F32 => go::<K, f32>(k, [(s1, l1), (s2, l2)]),
         _ => go::<K, f64>(k, [(s1, l1), (s2, l2)]),
-    }
+    })
 }
 
 pub(crate) fn fwd3<K: Kernel3>(k: &K, args: [(&CpuStorage, &Layout); 3]) -> Result<(CpuStorage, Shape)> {
@@ -307,10 +313,10 @@ pub(crate) fn fwd3<K: Kernel3>(k: &K, args: [(&CpuStorage, &Layout); 3]) -> Resu
         let arg = |i: usize| -> Result<(&[T], &Shape)> { Ok((slice::<T>(args[i].0, args[i].1)?, args[i].1.shape())) };
         k.run(arg(0)?, arg(1)?, arg(2)?).map(owned)
     }
-    match float_of(&args.map(|a| a.0))? {
+    kernel(|| match float_of(&args.map(|a| a.0))? {
         DType::F32 => go::<K, f32>(k, args),
         _ => go::<K, f64>(k, args),
-    }
+    })
 }
 
 /// `CustomOp3::cpu_fwd` for a [`Kernel3`]: the trait's signature, written once.
