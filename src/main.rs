@@ -271,6 +271,7 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     mbf_pipe::alloc::retain_freed_memory();
+    mbf_pipe::alloc::probe_zero_pages();
     if let Some(j) = cli.jobs {
         rayon::ThreadPoolBuilder::new().num_threads(j).build_global()?;
     }
