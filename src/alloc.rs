@@ -94,7 +94,7 @@ mod zero_pages {
     /// Mappings live at once; beyond, blocks come from mimalloc.
     const SLOTS: usize = 4096;
 
-    /// Whether the kernel maps untouched memory to a huge zero page (`super::probe`).
+    /// Whether the kernel maps untouched memory to a huge zero page (`super::probe_zero_pages`).
     pub static AVAILABLE: AtomicBool = AtomicBool::new(false);
     /// The live mappings' addresses (0: free). A slot is cleared before its mapping goes,
     /// so mimalloc can only be handed that address again after it has left the table.
@@ -211,15 +211,14 @@ pub fn with_zero_pages<R>(on: bool, f: impl FnOnce() -> R) -> R {
 /// Enables [`with_zero_pages`] where the kernel maps untouched memory to a huge zero page of
 /// the size the mappings are aligned to (transparent huge pages on, or on request, 2 MB
 /// pages, the huge zero page in use); elsewhere zero pages would be read faults per 4 KB
-/// page or real pages cleared. Returns whether it did.
-pub fn probe_zero_pages() -> bool {
+/// page or real pages cleared.
+pub fn probe_zero_pages() {
     let sys = |f: &str| std::fs::read_to_string(format!("/sys/kernel/mm/transparent_hugepage/{f}")).unwrap_or_default();
     let enabled = sys("enabled");
     let on = (enabled.contains("[always]") || enabled.contains("[madvise]"))
         && sys("hpage_pmd_size").trim() == zero_pages::HUGE.to_string()
         && sys("use_zero_page").trim() == "1";
     zero_pages::AVAILABLE.store(on, Relaxed);
-    on
 }
 
 /// Heap bytes allocated and not yet freed (0 when the counting allocator is not installed).
