@@ -2,10 +2,10 @@
 //! instance norm, ResNet bottlenecks, strided blocks and nearest up-sampling.
 
 use super::batch::{Level, Table};
-use super::ops::gather::{gather_max, gather_rows, positive_rows, Influences, KpAggregate};
+use super::ops::gather::{gather_max, gather_rows, kp_conv, positive_rows, Influences, KpAggregate};
 use super::ops::linear::{linear, Weight};
 use super::ops::linear_cat::{linear_cat, Arrange};
-use super::ops::norm::{channel_bias, div_rows, linear_instance_norm, linear_instance_norm_add};
+use super::ops::norm::{channel_bias, linear_instance_norm, linear_instance_norm_add};
 use super::params::KERNEL_POINTS;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -108,9 +108,8 @@ impl KpConv {
     /// row sums to > 0 (at least 1): the reference's normalisation, quirk included.
     pub fn forward(&self, x: &Tensor, queries: &[[f32; 3]], supports: &[[f32; 3]], t: &Table) -> Result<Tensor> {
         let infl = Arc::new(Geometry::new(queries, supports, t, &self.kernel, self.extent));
-        let op = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
-        let y = linear(&x.contiguous()?.apply_op1(op)?, &self.w, Weight::InOut)?;
-        div_rows(&y, positive_counts(x, t)?)
+        let agg = KpAggregate { idx: t.idx.clone(), k: t.width, infl, m: self.kernel.len() };
+        kp_conv(x, agg, &self.w, positive_counts(x, t)?)
     }
 }
 

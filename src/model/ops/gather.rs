@@ -2,8 +2,11 @@
 //! "shadow" neighbour) reads a zero row. Their backward passes are scatter-adds written
 //! here, since candle's scatter_add backward is broken on the CPU.
 
-use super::{fwd1, fwd2, par_zeroed, par_zeroed_with, Kernel1, Kernel2, Real};
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use super::linear::{weight_grad, Weight};
+use super::{
+    by_row_pieces, fwd1, fwd2, gemm_to, par_zeroed, par_zeroed_with, Kernel1, Kernel2, Kernel3, Mat, Out, Real,
+};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -401,14 +404,13 @@ impl Influences for Vec<f32> {
     }
 }
 
-/// Query ranges of the backward pass, each scattering into a buffer of its own: a fixed
-/// count, so that the sums, and hence the gradients, do not depend on the thread count.
+/// Query ranges of [`KpConv`]'s input gradient, each scattering into a buffer of its own: a
+/// fixed count, so that the sums, and hence the gradients, do not depend on the thread count.
 const BWD_PARTS: usize = 4;
 
-struct KpAggregateBwd {
-    op: KpAggregate,
-    rows: usize,
-}
+/// Elements of the aggregation gradient [`KpConvBwd`] makes at a time (a few queries' rows):
+/// they stay in cache between the product that makes them and the scatter that reads them.
+const DAGG_CHUNK: usize = 1 << 16;
 
 impl KpAggregate {
     /// Calls f(mi, h, s) for every non-zero influence h of one of query i's neighbours (support
@@ -464,29 +466,131 @@ impl Kernel1 for KpAggregate {
     }
 }
 
-impl Kernel1 for KpAggregateBwd {
-    fn run<T: Real>(&self, g: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
-        let (n, mc) = rows_cols(shape, "kp_aggregate backward")?;
-        let (k, m) = (self.op.k, self.op.m);
-        let c = mc / m.max(1);
-        self.op.check(n)?;
-        if mc != m * c {
-            bail!("kp_aggregate backward: {mc} columns for {m} kernel points");
+/// KPConv's dense half: y = (agg W) / counts, row by row, for agg = the [`KpAggregate`] of x.
+/// One graph node over (x, agg, W) in which agg is a plain input, not a node: its backward
+/// makes dAgg = (dy / counts) W^T a few queries at a time and scatters each piece into dx at
+/// once ([`KpConvBwd`]), so neither the [N, M C] gradient (the largest of a training step,
+/// 0.5 GB at level 0) nor candle's zeroed accumulator for it is ever held.
+#[derive(Clone)]
+struct KpConv {
+    agg: KpAggregate,
+    counts: Arc<Vec<f32>>,
+}
+
+impl Kernel3 for KpConv {
+    fn run<T: Real>(
+        &self,
+        _x: (&[T], &Shape),
+        (a, sa): (&[T], &Shape),
+        (w, sw): (&[T], &Shape),
+    ) -> Result<(Vec<T>, Shape)> {
+        let (n, mc) = rows_cols(sa, "kp_conv")?;
+        let (wmc, o) = rows_cols(sw, "kp_conv weights")?;
+        if wmc != mc || self.counts.len() != n {
+            bail!("kp_conv: aggregation {:?}, weights {:?} and {} counts", sa.dims(), sw.dims(), self.counts.len());
         }
+        if n * o * mc == 0 {
+            return Ok((vec![T::zero(); n * o], Shape::from((n, o))));
+        }
+        let (a, w) = (Mat { data: a, rs: mc, cs: 1 }, Mat { data: w, rs: o, cs: 1 });
+        assert!(a.fits(n, mc) && w.fits(mc, o), "kp_conv: operands out of bounds");
+        let mut y: Vec<T> = Vec::with_capacity(n * o);
+        let out = Out(y.as_mut_ptr());
+        by_row_pieces(n, |r0, rows, par| {
+            // SAFETY: rows r0.. of y (row stride o) belong to this piece alone and lie in its
+            // capacity; a's rows from r0 on lie in its slice; gemm writes every element of the
+            // piece without reading it, before the division reads it.
+            let piece = unsafe {
+                gemm_to(out.at(r0 * o), o, false, a.skip(r0 * mc), w, (rows, o, mc), par);
+                std::slice::from_raw_parts_mut(out.at(r0 * o), rows * o)
+            };
+            for (row, &d) in piece.chunks_exact_mut(o).zip(&self.counts[r0..]) {
+                let d = T::from_f64(d as f64);
+                row.iter_mut().for_each(|v| *v = *v / d);
+            }
+        });
+        // SAFETY: the pieces cover all n rows, each written in full above.
+        unsafe { y.set_len(n * o) };
+        Ok((y, Shape::from((n, o))))
+    }
+}
+
+impl CustomOp3 for KpConv {
+    fn name(&self) -> &'static str {
+        "kp_conv"
+    }
+
+    cpu_fwd3!();
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        agg: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dyc = super::norm::div_rows(&dy.contiguous()?, &self.counts)?;
+        let dx = match x.track_op() {
+            true => Some(dyc.apply_op2_no_bwd(w, &KpConvBwd { agg: self.agg.clone(), rows: x.dim(0)? })?),
+            false => None,
+        };
+        let dw = match w.track_op() {
+            true => Some(weight_grad(agg, &dyc, Weight::InOut)?),
+            false => None,
+        };
+        Ok((dx, None, dw))
+    }
+}
+
+/// The input gradient of [`KpConv`] on (dy / counts [N, O], W [M C, O]): dx [rows, C].
+struct KpConvBwd {
+    agg: KpAggregate,
+    rows: usize,
+}
+
+impl Kernel2 for KpConvBwd {
+    fn run<T: Real>(&self, g: &[T], sg: &Shape, w: &[T], sw: &Shape) -> Result<(Vec<T>, Shape)> {
+        let (n, o) = rows_cols(sg, "kp_conv backward")?;
+        let (mc, wo) = rows_cols(sw, "kp_conv backward")?;
+        let (k, m) = (self.agg.k, self.agg.m);
+        let c = mc / m.max(1);
+        self.agg.check(n)?;
+        if wo != o || mc != m * c {
+            bail!("kp_conv backward: gradient {:?} for weights {:?} of {m} kernel points", sg.dims(), sw.dims());
+        }
+        if mc * o == 0 {
+            return Ok((vec![T::zero(); self.rows * c], Shape::from((self.rows, c))));
+        }
+        // dAgg's rows for queries q0.. are g's rows times W^T, read as [O, M C] from W.
+        let (g, wt) = (Mat { data: g, rs: o, cs: 1 }, Mat { data: w, rs: 1, cs: o });
+        assert!(g.fits(n.max(1), o) && wt.fits(o, mc), "kp_conv backward: operands out of bounds");
+        let chunk = (DAGG_CHUNK / mc).max(1);
         let per = n.div_ceil(BWD_PARTS).max(1);
         let parts: Vec<Vec<T>> = (0..BWD_PARTS)
             .into_par_iter()
             .map(|p| {
                 let mut dx = vec![T::zero(); self.rows * c];
                 let mut h = vec![0f32; k * m];
-                kernels::scatter_queries(
-                    &self.op,
-                    (p * per).min(n)..((p + 1) * per).min(n),
-                    g,
-                    self.rows,
-                    &mut h,
-                    &mut dx,
-                );
+                let mut dagg = vec![T::zero(); chunk * mc];
+                let (first, end) = ((p * per).min(n), ((p + 1) * per).min(n));
+                for q0 in (first..end).step_by(chunk) {
+                    let q1 = (q0 + chunk).min(end);
+                    // SAFETY: dagg holds chunk >= q1 - q0 rows of mc, written without being
+                    // read; g's rows q0..q1 and W^T fit their slices (asserted above).
+                    unsafe {
+                        gemm_to(
+                            dagg.as_mut_ptr(),
+                            mc,
+                            false,
+                            g.skip(q0 * o),
+                            wt,
+                            (q1 - q0, mc, o),
+                            gemm::Parallelism::None,
+                        )
+                    };
+                    kernels::scatter_queries(&self.agg, q0..q1, &dagg, self.rows, &mut h, &mut dx);
+                }
                 dx
             })
             .collect();
@@ -504,6 +608,23 @@ impl Kernel1 for KpAggregateBwd {
         });
         Ok((dx, Shape::from((self.rows, c))))
     }
+}
+
+impl CustomOp2 for KpConvBwd {
+    fn name(&self) -> &'static str {
+        "kp_conv_bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fwd2(self, s1, l1, s2, l2)
+    }
+}
+
+/// KPConv of x [rows, C]: (the aggregation `agg` of x, times the kernel weights w [M C, O])
+/// with row i divided by counts[i] ([`KpConv`]).
+pub fn kp_conv(x: &Tensor, agg: KpAggregate, w: &Tensor, counts: Vec<f32>) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let a = x.apply_op1_no_bwd(&agg)?;
+    x.apply_op3(&a, &w.contiguous()?, KpConv { agg, counts: Arc::new(counts) })
 }
 
 /// The aggregation's loops, compiled for AVX2 too and run so where the CPU has it (the
@@ -541,14 +662,13 @@ mod kernels {
     }
 
     crate::cpu::avx2_dispatch! {
-        /// Scatters queries `range`'s output gradients g [N, M C] back to the `rows` support
-        /// rows of dx [rows, C].
+        /// Scatters the aggregation gradients g [len(range), M C] of queries `range` back to
+        /// the `rows` support rows of dx [rows, C].
         pub(super) fn scatter_queries<T: Real>(
             op: &KpAggregate, range: Range<usize>, g: &[T], rows: usize, h: &mut [f32], dx: &mut [T],
         ) {
             let (m, c) = (op.m, dx.len() / rows.max(1));
-            for i in range {
-                let gi = &g[i * m * c..(i + 1) * m * c];
+            for (i, gi) in range.zip(g.chunks_exact(m * c)) {
                 op.each(i, rows, h, |mi, h: T, s| {
                     for (dv, &gv) in dx[s * c..(s + 1) * c].iter_mut().zip(&gi[mi * c..(mi + 1) * c]) {
                         *dv += h * gv;
@@ -559,25 +679,13 @@ mod kernels {
     }
 }
 
-impl CustomOp1 for KpAggregateBwd {
-    fn name(&self) -> &'static str {
-        "kp_aggregate_bwd"
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        fwd1(self, s, l)
-    }
-}
-
+/// Forward only: KPConv differentiates the aggregation itself ([`KpConv`]).
 impl CustomOp1 for KpAggregate {
     fn name(&self) -> &'static str {
         "kp_aggregate"
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd1(self, s, l)
-    }
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let op = KpAggregateBwd { op: self.clone(), rows: arg.dim(0)? };
-        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&op)?))
     }
 }
 
@@ -731,7 +839,7 @@ mod tests {
     }
 
     #[test]
-    fn kp_aggregate_is_the_weighted_neighbour_sum_and_its_gradient() {
+    fn kp_aggregate_is_the_weighted_neighbour_sum() {
         // c = 1 takes the dense path over the kernel points.
         for c in [1usize, 2] {
             let (n, k, m) = (3usize, 2usize, 3usize);
@@ -739,7 +847,7 @@ mod tests {
             let ids = idx(&[0, 1, 3, 4, 2, 2]);
             let infl: Vec<f32> = (0..n * k * m).map(|i| if i % 4 == 0 { 0.0 } else { 0.1 * i as f32 }).collect();
             let op = KpAggregate { idx: ids.clone(), k, infl: Arc::new(infl.clone()), m };
-            let y: Vec<Vec<f64>> = x.apply_op1(op.clone()).unwrap().to_vec2().unwrap();
+            let y: Vec<Vec<f64>> = x.apply_op1_no_bwd(&op).unwrap().to_vec2().unwrap();
             let xv: Vec<Vec<f64>> = x.to_vec2().unwrap();
             for i in 0..n {
                 for mi in 0..m {
@@ -752,7 +860,35 @@ mod tests {
                     }
                 }
             }
-            check(&[x], |t| t[0].apply_op1(op.clone()), 8, 1e-6);
+        }
+    }
+
+    /// KPConv's op is the aggregation times the weights over the counts: in f32 the bits of
+    /// `linear` and a broadcast division over several row pieces, and in f64 its gradients
+    /// against finite differences (one channel, the first layer's, and two).
+    #[test]
+    fn kp_conv_is_the_aggregation_times_the_weights_over_the_counts() {
+        let (n, k, m, c, o, rows) = (2500usize, 4usize, 3usize, 5usize, 7usize, 40usize);
+        let mut rng = crate::rng::Rng::new(21);
+        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
+        let infl: Vec<f32> =
+            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let counts: Vec<f32> = (0..n).map(|i| (i % 5 + 1) as f32).collect();
+        let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl), m };
+        let f32_of = |t: Tensor| t.to_dtype(candle_core::DType::F32).unwrap();
+        let (x, w) = (f32_of(uniform(&[rows, c], -1.0, 1.0, 22)), f32_of(uniform(&[m * c, o], -1.0, 1.0, 23)));
+        let ours = kp_conv(&x, op.clone(), &w, counts.clone()).unwrap();
+        let agg = x.apply_op1_no_bwd(&op).unwrap();
+        let ct = Tensor::from_vec(counts, (n, 1), x.device()).unwrap();
+        let want = super::super::linear::linear(&agg, &w, Weight::InOut).unwrap().broadcast_div(&ct).unwrap();
+        assert_eq!(super::super::gradcheck::bits(&[ours]), super::super::gradcheck::bits(&[want]));
+        for c in [1usize, 2] {
+            let (n, k, m, o) = (3usize, 2usize, 3usize, 2usize);
+            let ids = idx(&[0, 1, 3, 4, 2, 2]);
+            let infl: Vec<f32> = (0..n * k * m).map(|i| if i % 4 == 0 { 0.0 } else { 0.1 * i as f32 }).collect();
+            let op = KpAggregate { idx: ids, k, infl: Arc::new(infl), m };
+            let (x, w) = (uniform(&[4, c], -1.0, 1.0, 24), uniform(&[m * c, o], -1.0, 1.0, 25));
+            check(&[x, w], |t| kp_conv(&t[0], op.clone(), &t[1], vec![1.0, 2.0, 3.0]), 12, 1e-6);
         }
     }
 
@@ -783,48 +919,59 @@ mod tests {
         }
     }
 
-    /// Enough queries that every backward range holds many and the final sum spans several
-    /// chunks: the gradient against one sequential scatter of the same products.
+    /// Enough queries that every backward range takes two chunks of the aggregation
+    /// gradient and the final sum spans several pieces: both gradients against sequential
+    /// f64 sums; and without a gradient for x (the first layer's constant input), the same
+    /// weight gradient.
     #[test]
-    fn kp_aggregate_backward_over_ranges_matches_a_sequential_scatter() {
-        let (n, k, m, c, rows) = (40usize, 5usize, 3usize, 700usize, 30usize);
+    fn kp_conv_backward_over_ranges_and_chunks_matches_sequential_sums() {
+        let (n, k, m, c, o, rows) = (2000usize, 5usize, 3usize, 64usize, 4usize, 300usize);
         let mut rng = crate::rng::Rng::new(9);
         let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
         let infl: Vec<f32> =
             (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let counts: Vec<f32> = (0..n).map(|i| (i % 3 + 1) as f32).collect();
         let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl.clone()), m };
-        let x = Var::from_tensor(&uniform(&[rows, c], -1.0, 1.0, 10)).unwrap();
-        let g = uniform(&[n, m * c], -1.0, 1.0, 11);
-        let y = x.as_tensor().apply_op1(op).unwrap();
-        let dx: Vec<f64> = (y * &g)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap()
-            .get(&x)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let gv: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
-        let mut want = vec![0f64; rows * c];
+        let (x, w) = (
+            Var::from_tensor(&uniform(&[rows, c], -1.0, 1.0, 10)).unwrap(),
+            Var::from_tensor(&uniform(&[m * c, o], -1.0, 1.0, 12)).unwrap(),
+        );
+        let g = uniform(&[n, o], -1.0, 1.0, 11);
+        let grads = |x: &Tensor| {
+            (kp_conv(x, op.clone(), &w, counts.clone()).unwrap() * &g).unwrap().sum_all().unwrap().backward().unwrap()
+        };
+        let flat = |t: &Tensor| -> Vec<f64> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let both = grads(x.as_tensor());
+        let (dx, dw) = (flat(both.get(&x).unwrap()), flat(both.get(&w).unwrap()));
+        let (gv, wv, xv) = (flat(&g), flat(&w), flat(&x));
+        let mut want_dx = vec![0f64; rows * c];
+        let mut want_dw = vec![0f64; m * c * o];
         for i in 0..n {
+            let dyc: Vec<f64> = (0..o).map(|q| gv[i * o + q] / counts[i] as f64).collect();
             for j in 0..k {
                 let s = ids[i * k + j] as usize;
                 for mi in 0..m {
                     let h = infl[(i * k + j) * m + mi] as f64;
-                    if s < rows && h != 0.0 {
-                        for ch in 0..c {
-                            want[s * c + ch] += h * gv[i * m * c + mi * c + ch];
+                    if s >= rows || h == 0.0 {
+                        continue;
+                    }
+                    for ch in 0..c {
+                        let r = mi * c + ch;
+                        let dagg: f64 = (0..o).map(|q| dyc[q] * wv[r * o + q]).sum();
+                        want_dx[s * c + ch] += h * dagg;
+                        for q in 0..o {
+                            want_dw[r * o + q] += h * xv[s * c + ch] * dyc[q];
                         }
                     }
                 }
             }
         }
-        assert!(rows * c > 1 << 14 && n > 4 * BWD_PARTS);
-        let err = dx.iter().zip(&want).fold(0f64, |e, (a, b)| e.max((a - b).abs()));
-        assert!(err < 1e-12, "max abs difference {err:e}");
+        assert!(rows * c > 1 << 14 && n / BWD_PARTS > DAGG_CHUNK / (m * c), "a range in one chunk");
+        for (what, got, want) in [("dx", &dx, &want_dx), ("dw", &dw, &want_dw)] {
+            let err = got.iter().zip(want).fold(0f64, |e, (a, b)| e.max((a - b).abs()));
+            assert!(err < 1e-9, "{what}: max abs difference {err:e}");
+        }
+        let constant = grads(&x.as_tensor().detach());
+        assert_eq!(flat(constant.get(&w).unwrap()), dw, "the weight gradient without one for x");
     }
 }

@@ -149,8 +149,12 @@ impl CustomOp2 for Gemm {
 pub(super) fn grads(x: &Tensor, w: &Tensor, dy: &Tensor, weight: Weight) -> Result<(Tensor, Tensor)> {
     let dy = dy.contiguous()?;
     let dx = dy.apply_op2_no_bwd(w, &Gemm { role: Role::InputGrad, weight })?;
-    let dw = dy.apply_op2_no_bwd(x, &Gemm { role: Role::WeightGrad, weight })?;
-    Ok((dx, dw))
+    Ok((dx, weight_grad(x, &dy, weight)?))
+}
+
+/// The weight gradient alone (in `weight`'s layout) of y = x w for output gradient dy.
+pub(super) fn weight_grad(x: &Tensor, dy: &Tensor, weight: Weight) -> Result<Tensor> {
+    dy.contiguous()?.apply_op2_no_bwd(x, &Gemm { role: Role::WeightGrad, weight })
 }
 
 /// x w without a graph node (for ops that hold the product as an input of their own).

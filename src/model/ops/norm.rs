@@ -684,14 +684,12 @@ impl candle_core::CustomOp1 for DivRows {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd1(self, s, l)
     }
-    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&DivRows(self.0.clone()))?))
-    }
 }
 
-/// x [N, C] with row n divided by d[n].
-pub fn div_rows(x: &Tensor, d: Vec<f32>) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(DivRows(Arc::new(d)))
+/// x [N, C] with row n divided by d[n], outside the graph (KPConv's output gradient; its
+/// forward divides in the product's pass).
+pub(super) fn div_rows(x: &Tensor, d: &Arc<Vec<f32>>) -> Result<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&DivRows(d.clone()))
 }
 
 #[cfg(test)]
@@ -938,18 +936,16 @@ mod tests {
         assert!(channel_bias_act(&x, &b, None, Some(-0.5)).is_err());
     }
 
-    /// The bits of broadcast_div, value and gradient, across parallel tasks; and its shapes.
+    /// The bits of broadcast_div across parallel tasks; and its shapes.
     #[test]
     fn div_rows_equals_broadcast_div_bit_for_bit() {
         let (n, c) = (3 * TASK_ELEMS / 32 + 5, 32);
         let x = uniform(&[n, c], -1.0, 1.0, 160).to_dtype(DType::F32).unwrap();
         let d: Vec<f32> = (0..n).map(|i| (i % 7 + 1) as f32).collect();
         let dt = Tensor::from_vec(d.clone(), (n, 1), x.device()).unwrap();
-        let ours = vjp(std::slice::from_ref(&x), |t| div_rows(&t[0], d.clone()));
-        let candle = vjp(std::slice::from_ref(&x), |t| t[0].broadcast_div(&dt));
-        assert_eq!(bits(&ours), bits(&candle));
-        check(&[uniform(&[6, 3], -1.0, 1.0, 161)], |t| div_rows(&t[0], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), 18, 1e-6);
-        assert!(div_rows(&x, vec![1.0; n - 1]).is_err());
+        let ours = div_rows(&x, &Arc::new(d)).unwrap();
+        assert_eq!(bits(&[ours]), bits(&[x.broadcast_div(&dt).unwrap()]));
+        assert!(div_rows(&x, &Arc::new(vec![1.0; n - 1])).is_err());
     }
 
     #[test]
