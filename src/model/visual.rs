@@ -1,7 +1,7 @@
 //! The visual branch (reference.md 3.1): a ResNet18 encoder without max pooling and a
 //! bilinear U-Net decoder, on the stacked views [S, C, H, W].
 
-use super::ops::act::{add_leaky, leaky_relu, prelu};
+use super::ops::act::{leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x_cat;
 use super::ops::norm::{batch_norm_train, channel_bias, channel_bias_act};
 use super::{BnMode, Ctx};
@@ -108,9 +108,8 @@ impl Conv2d {
             BnMode::Batch => {
                 let y = self.biased(conv(&self.w)?)?;
                 match (r, act) {
-                    (None, _) => bn.forward(&y, act, ctx),
-                    (Some(r), Some(s)) => add_leaky(&bn.forward(&y, None, ctx)?, r, s),
                     (Some(_), None) => candle_core::bail!("a residual join needs its activation"),
+                    _ => bn.forward_add(&y, r, act, ctx),
                 }
             }
         }
@@ -151,17 +150,26 @@ impl BatchNorm {
 
     /// The norm, then a leaky ReLU of slope `act` if given (in batch mode one fused op).
     pub fn forward(&self, x: &Tensor, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
+        self.forward_add(x, None, act, ctx)
+    }
+
+    /// act(bn(x) + r), r given; with batch statistics one node ([`batch_norm_train`]).
+    fn forward_add(&self, x: &Tensor, r: Option<&Tensor>, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
         let (s, c, h, w) = x.dims4()?;
         let per = |t: &Tensor| t.reshape((1, c, 1, 1));
         match ctx.bn {
             BnMode::Eval => {
                 let (scale, shift) = self.eval_affine()?;
                 let y = x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)?;
+                let y = match r {
+                    Some(r) => (y + r)?,
+                    None => y,
+                };
                 with_act(y, act)
             }
             BnMode::Batch => {
                 let g = ctx.views_per_pair;
-                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, g, BN_EPS, act)?;
+                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, r, g, BN_EPS, act)?;
                 if ctx.training {
                     self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
                 }

@@ -154,46 +154,6 @@ impl CustomOp2 for Prelu {
     }
 }
 
-/// leaky_relu(a + b, s) as one op with one output to keep (residual joins).
-struct AddLeaky(f64);
-
-impl Kernel2 for AddLeaky {
-    fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
-        if sa != sb {
-            bail!("add + leaky relu: shapes {sa:?} and {sb:?}");
-        }
-        let s = T::from_f64(self.0);
-        let out = par_zeroed(a.len(), TASK, |t, o| {
-            let (a, b) = (&a[t * TASK..][..o.len()], &b[t * TASK..][..o.len()]);
-            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                let v = a + b;
-                *o = leak(v, v, s);
-            }
-        });
-        Ok((out, sa.clone()))
-    }
-}
-
-impl CustomOp2 for AddLeaky {
-    fn name(&self) -> &'static str {
-        "add_leaky_relu"
-    }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        fwd2(self, s1, l1, s2, l2)
-    }
-    fn bwd(&self, _a: &Tensor, _b: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = leaky_grad(g, y, self.0)?;
-        Ok((Some(g.clone()), Some(g)))
-    }
-}
-
-/// leaky_relu(a + b, slope) (slope >= 0; 0 is relu), bit for bit as the two ops, with one
-/// intermediate fewer in the graph.
-pub fn add_leaky(a: &Tensor, b: &Tensor, slope: f64) -> Result<Tensor> {
-    check_output_mask_slope("add_leaky", slope)?;
-    a.contiguous()?.apply_op2(&b.contiguous()?, AddLeaky(slope))
-}
-
 /// Leaky ReLU of slope `slope`; 0 is ReLU.
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Leaky(slope))
@@ -241,35 +201,6 @@ mod tests {
         let x = (x * signs).unwrap();
         check(&[x.clone()], |t| leaky_relu(&t[0], 0.1), 20, 1e-6);
         check(&[x, Tensor::new(&[0.3f64], &Device::Cpu).unwrap()], |t| prelu(&t[0], &t[1]), 20, 1e-6);
-    }
-
-    /// The fused residual join gives the bits of the add followed by the activation, its
-    /// value and both gradients, across parallel chunks; and it refuses a negative slope.
-    #[test]
-    fn add_leaky_equals_add_then_leaky_relu_bit_for_bit() {
-        let n = 2 * TASK + 7;
-        let a = uniform(&[n], -1.0, 1.0, 6).to_dtype(candle_core::DType::F32).unwrap();
-        let b = uniform(&[n], -1.0, 1.0, 7).to_dtype(candle_core::DType::F32).unwrap();
-        let c = uniform(&[n], -1.0, 1.0, 8).to_dtype(candle_core::DType::F32).unwrap();
-        for slope in [0.0, 0.1] {
-            let run = |f: &dyn Fn(&Tensor, &Tensor) -> Tensor| -> Vec<Vec<u32>> {
-                let (va, vb) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
-                let y = f(va.as_tensor(), vb.as_tensor());
-                let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
-                bits(&[y, g.get(&va).unwrap().clone(), g.get(&vb).unwrap().clone()])
-            };
-            let fused = run(&|a, b| add_leaky(a, b, slope).unwrap());
-            let apart = run(&|a, b| leaky_relu(&(a + b).unwrap(), slope).unwrap());
-            assert_eq!(fused, apart, "slope {slope}");
-        }
-        check(
-            &[uniform(&[30], -1.0, 1.0, 9), uniform(&[30], -1.0, 1.0, 10)],
-            |t| add_leaky(&t[0], &t[1], 0.1),
-            20,
-            1e-6,
-        );
-        assert!(add_leaky(&a, &b, -0.1).is_err());
-        assert!(add_leaky(&a, &b.narrow(0, 0, 10).unwrap(), 0.1).is_err());
     }
 
     /// Over several parallel chunks: values and the slope's gradient against direct sums.

@@ -122,9 +122,17 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64;
     s
 }
 
-/// out = k0 u + k1 v + k2, with the coefficients k of the value's (g, c), then a leaky ReLU
-/// of slope `act` if one is given (on each slab while it is in cache).
-fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], act: Option<f64>) -> Vec<T> {
+/// out = k0 u + k1 v + k2 (or, `SHIFT_FIRST`, (k0 u + k2) + k1 v: a norm and then a
+/// residual, as the separate ops round it), with the coefficients k of the value's (g, c),
+/// then a leaky ReLU of slope `act` if one is given (on each slab while it is in cache).
+fn channel_affine<T: Real, const SHIFT_FIRST: bool>(
+    d: Dims,
+    u: &[T],
+    v: &[T],
+    k: &[[f64; 3]],
+    act: Option<f64>,
+) -> Vec<T> {
+    let f = |k0: T, a: T, k1: T, b: T, k2: T| if SHIFT_FIRST { k0 * a + k2 + k1 * b } else { k0 * a + k1 * b + k2 };
     // One array per coefficient, so that a row of channels is a vector operation.
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
     let (slab, per) = (d.c * d.i, d.slabs());
@@ -139,13 +147,13 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], act: Optio
             if d.i == 1 {
                 let vals = os.iter_mut().zip(us.iter().zip(vs));
                 for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                    *o = k0 * a + k1 * b + k2;
+                    *o = f(k0, a, k1, b, k2);
                 }
             } else {
                 let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
                 for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
                     for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                        *o = k0 * a + k1 * b + k2;
+                        *o = f(k0, a, k1, b, k2);
                     }
                 }
             }
@@ -232,7 +240,7 @@ impl Kernel2 for Affine {
     fn run<T: Real>(&self, u: &[T], su: &Shape, v: &[T], sv: &Shape) -> Result<(Vec<T>, Shape)> {
         self.d.check(su, "channel affine")?;
         self.d.check(sv, "channel affine")?;
-        Ok((channel_affine(self.d, u, v, &self.k, None), su.clone()))
+        Ok((channel_affine::<T, false>(self.d, u, v, &self.k, None), su.clone()))
     }
 }
 
@@ -265,11 +273,20 @@ impl Normalise {
     }
 
     fn apply<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T]) -> Result<(Vec<T>, Shape)> {
-        self.apply_add(x, sx, w, b, None)
+        self.apply_add(x, sx, w, b, None, false)
     }
 
-    /// The norm of x, plus the residual r (x's shape) when given, then the activation.
-    fn apply_add<T: Real>(&self, x: &[T], sx: &Shape, w: &[T], b: &[T], r: Option<&[T]>) -> Result<(Vec<T>, Shape)> {
+    /// The norm of x, plus the residual r (x's shape) when given, then the activation; the
+    /// residual is added after the norm's shift if `shift_first`, else before it.
+    fn apply_add<T: Real>(
+        &self,
+        x: &[T],
+        sx: &Shape,
+        w: &[T],
+        b: &[T],
+        r: Option<&[T]>,
+        shift_first: bool,
+    ) -> Result<(Vec<T>, Shape)> {
         self.d.check(sx, "channel norm")?;
         if w.len() != self.d.c || b.len() != self.d.c {
             bail!("channel norm: weight/bias of {}/{} for {} channels", w.len(), b.len(), self.d.c);
@@ -284,7 +301,11 @@ impl Normalise {
                 [scale, r.map_or(0.0, |_| 1.0), WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
             })
             .collect();
-        Ok((channel_affine(self.d, x, r.unwrap_or(x), &k, self.act), sx.clone()))
+        let y = match shift_first {
+            true => channel_affine::<T, true>(self.d, x, r.unwrap_or(x), &k, self.act),
+            false => channel_affine::<T, false>(self.d, x, r.unwrap_or(x), &k, self.act),
+        };
+        Ok((y, sx.clone()))
     }
 }
 
@@ -311,22 +332,67 @@ impl CustomOp3 for Normalise {
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = self.d;
         let wv: Vec<f64> = w.to_dtype(DType::F64)?.to_vec1()?;
         let (dx, sums) = self.input_grad(x, &wv, y, dy)?;
+        let (dw, db) = self.param_grads(&sums, x)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// BatchNorm's part of a ResNet block's join: act(norm(x) weight + bias + r) as one node
+/// on (x, [weight, bias], r), the parameters concatenated since an op takes three inputs;
+/// the norm's output before the join is never a tensor. The residual is added after the
+/// norm's shift, so the values are the separate ops' bits.
+struct NormaliseAdd(Normalise);
+
+impl Kernel3 for NormaliseAdd {
+    fn run<T: Real>(&self, x: (&[T], &Shape), wb: (&[T], &Shape), r: (&[T], &Shape)) -> Result<(Vec<T>, Shape)> {
+        let c = self.0.d.c;
+        if wb.0.len() != 2 * c {
+            bail!("channel norm: {} parameters for {c} channels", wb.0.len());
+        }
+        let (w, b) = wb.0.split_at(c);
+        self.0.apply_add(x.0, x.1, w, b, Some(r.0), true)
+    }
+}
+
+impl CustomOp3 for NormaliseAdd {
+    fn name(&self) -> &'static str {
+        "channel_norm_add"
+    }
+
+    cpu_fwd3!();
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        _r: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let wv: Vec<f64> = wb.narrow(0, 0, self.0.d.c)?.to_dtype(DType::F64)?.to_vec1()?;
+        let g = act_grad(dy, y, self.0.act)?;
+        let (dx, sums) = self.0.input_grad_masked(x, &wv, &g)?;
+        let (dw, db) = self.0.param_grads(&sums, x)?;
+        Ok((Some(dx), Some(Tensor::cat(&[dw, db], 0)?), Some(g)))
+    }
+}
+
+impl Normalise {
+    /// dweight = sum_g inv S1 and dbias = sum_g S0 per channel, from the sums of
+    /// [`Normalise::input_grad`], in x's dtype.
+    fn param_grads(&self, sums: &[f64], x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let d = self.d;
         let (s0, s1) = sums.split_at(d.g * d.c);
         let inv = self.inv_std();
         let per_channel = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
             let v: Vec<f64> = (0..d.c).map(|c| (0..d.g).map(|g| f(g * d.c + c)).sum()).collect();
             Tensor::new(v, x.device())?.to_dtype(x.dtype())
         };
-        let dw = per_channel(&|gc| inv[gc] * s1[gc])?;
-        let db = per_channel(&|gc| s0[gc])?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        Ok((per_channel(&|gc| inv[gc] * s1[gc])?, per_channel(&|gc| s0[gc])?))
     }
-}
 
-impl Normalise {
     /// dx of [`Normalise::bwd`] at input x and weight values wv (output y, output gradient
     /// dy), with the sums [S0 per (g, c), then S1 per (g, c)] it was made from.
     fn input_grad(&self, x: &Tensor, wv: &[f64], y: &Tensor, dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
@@ -376,7 +442,7 @@ impl Kernel1 for LinearNorm {
 impl Kernel2 for LinearNorm {
     fn run<T: Real>(&self, z: &[T], sz: &Shape, r: &[T], _sr: &Shape) -> Result<(Vec<T>, Shape)> {
         let c = self.norm.d.c;
-        self.norm.apply_add(z, sz, &vec![T::one(); c], &vec![T::zero(); c], Some(r))
+        self.norm.apply_add(z, sz, &vec![T::one(); c], &vec![T::zero(); c], Some(r), false)
     }
 }
 
@@ -474,13 +540,15 @@ pub fn instance_norm_rows(x: &Tensor, eps: f64, act: Option<f64>) -> Result<Tens
 }
 
 /// BatchNorm2d of x [S, C, H, W] with batch statistics taken separately for each of `groups`
-/// consecutive groups of S / groups images, then weight [C] and bias [C], then with `act` a
-/// leaky ReLU of that slope (>= 0; 0 is relu). Returns y and the statistics used, mean and
-/// biased variance, each [groups, C] (no gradient).
+/// consecutive groups of S / groups images, then weight [C] and bias [C], then with a
+/// residual r (x's shape) + r ([`NormaliseAdd`]), then with `act` a leaky ReLU of that slope
+/// (>= 0; 0 is relu). Returns y and the statistics used, mean and biased variance, each
+/// [groups, C] (no gradient).
 pub fn batch_norm_train(
     x: &Tensor,
     weight: &Tensor,
     bias: &Tensor,
+    r: Option<&Tensor>,
     groups: usize,
     eps: f64,
     act: Option<f64>,
@@ -489,7 +557,17 @@ pub fn batch_norm_train(
     if groups == 0 || s % groups != 0 {
         bail!("batch_norm_train: {s} images do not split into {groups} groups");
     }
-    let (y, stats) = normalise(x, weight, bias, Dims { g: groups, o: s / groups, c, i: h * w }, eps, act)?;
+    let d = Dims { g: groups, o: s / groups, c, i: h * w };
+    let (y, stats) = match r {
+        None => normalise(x, weight, bias, d, eps, act)?,
+        Some(r) if r.dims() != x.dims() => bail!("batch_norm_train: a residual of {:?} for {:?}", r.dims(), x.dims()),
+        Some(r) => {
+            let x = x.contiguous()?;
+            let (op, stats) = Normalise::of(&x, d, eps, act, "channel norm")?;
+            let wb = Tensor::cat(&[weight, bias], 0)?;
+            (x.apply_op3(&wb, &r.contiguous()?, NormaliseAdd(op))?, stats)
+        }
+    };
     Ok((y, stats.get(0)?, stats.get(1)?))
 }
 
@@ -727,7 +805,7 @@ mod tests {
             let x = uniform(&shape, -1.0, 2.0, 70 + i as u64);
             let w = uniform(&[shape[1]], 0.5, 1.5, 80 + i as u64);
             let b = uniform(&[shape[1]], -0.5, 0.5, 90 + i as u64);
-            check(&[x, w, b], |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5, None)?.0), 25, 1e-6);
+            check(&[x, w, b], |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], None, groups, 1e-5, None)?.0), 25, 1e-6);
         }
     }
 
@@ -749,9 +827,10 @@ mod tests {
         let b = uniform(&[8], -0.5, 0.5, 112);
         for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-5)] {
             let inputs: Vec<Tensor> = [&x, &w, &b].iter().map(|t| t.to_dtype(dtype).unwrap()).collect();
-            let (_, mean, var) = batch_norm_train(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5, None).unwrap();
+            let (_, mean, var) =
+                batch_norm_train(&inputs[0], &inputs[1], &inputs[2], None, groups, 1e-5, None).unwrap();
             let [_, mean_c, var_c] = bn_composed(&inputs[0], &inputs[1], &inputs[2], groups, 1e-5).unwrap();
-            let ours = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], groups, 1e-5, None)?.0));
+            let ours = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], None, groups, 1e-5, None)?.0));
             let comp = vjp(&inputs, |t| Ok(bn_composed(&t[0], &t[1], &t[2], groups, 1e-5)?[0].clone()));
             let e = rel(&[&ours[..], &[mean, var]].concat(), &[&comp[..], &[mean_c, var_c]].concat());
             eprintln!(
@@ -785,6 +864,7 @@ mod tests {
             &x.reshape((3000, 2, 1, 1)).unwrap(),
             &Tensor::ones(2, DType::F32, x.device()).unwrap(),
             &Tensor::zeros(2, DType::F32, x.device()).unwrap(),
+            None,
             1,
             1e-5,
             None,
@@ -812,8 +892,9 @@ mod tests {
         let rows = uniform(&[10000, 8], -1.0, 3.0, 153).to_dtype(DType::F32).unwrap();
         for slope in [0.0, 0.1] {
             let inputs = [x.clone(), w.clone(), b.clone()];
-            let fused = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], 2, 1e-5, Some(slope))?.0));
-            let apart = vjp(&inputs, |t| leaky_relu(&batch_norm_train(&t[0], &t[1], &t[2], 2, 1e-5, None)?.0, slope));
+            let fused = vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], None, 2, 1e-5, Some(slope))?.0));
+            let apart =
+                vjp(&inputs, |t| leaky_relu(&batch_norm_train(&t[0], &t[1], &t[2], None, 2, 1e-5, None)?.0, slope));
             assert_eq!(bits(&fused), bits(&apart), "batch norm, slope {slope}");
             let negative = fused[0].le(0f32).unwrap().to_dtype(DType::F32).unwrap().sum_all().unwrap();
             assert!(negative.to_scalar::<f32>().unwrap() > 100.0, "too few masked values to test the mask");
@@ -847,19 +928,20 @@ mod tests {
         assert!(linear_instance_norm(&inputs[0], &inputs[1], 1e-5, Some(-0.1)).is_err());
     }
 
-    /// With a residual, the join equals the unary block then add_leaky up to rounding (the
+    /// With a residual, the join equals the unary block, the add and the leaky ReLU up to
+    /// rounding (the
     /// residual is added before the norm's shift), gradients of x, w and r included, and
     /// matches finite differences; a residual of another shape is refused.
     #[test]
     fn linear_instance_norm_add_equals_the_block_then_the_join() {
-        use crate::model::ops::act::add_leaky;
+        use crate::model::ops::act::leaky_relu;
         let n = 3 * TASK_ELEMS / 48 + 7;
         let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
         let x = f32(uniform(&[n, 24], -1.0, 1.0, 174));
         let (w, r) = (f32(uniform(&[48, 24], -0.5, 0.5, 175)), f32(uniform(&[n, 48], -2.0, 2.0, 176)));
         let inputs = [x, w, r];
         let fused = vjp(&inputs, |t| linear_instance_norm_add(&t[0], &t[1], &t[2], 1e-5, Some(0.1)));
-        let apart = vjp(&inputs, |t| add_leaky(&linear_instance_norm(&t[0], &t[1], 1e-5, None)?, &t[2], 0.1));
+        let apart = vjp(&inputs, |t| leaky_relu(&(linear_instance_norm(&t[0], &t[1], 1e-5, None)? + &t[2])?, 0.1));
         for (k, e) in rel(&fused, &apart).iter().enumerate() {
             assert!(*e < 1e-5, "tensor {k} off by {e:e}");
         }
@@ -868,6 +950,36 @@ mod tests {
         check(&[x, w, r], |t| linear_instance_norm_add(&t[0], &t[1], &t[2], 1e-5, Some(0.1)), 30, 1e-6);
         let short = inputs[2].narrow(1, 0, 47).unwrap();
         assert!(linear_instance_norm_add(&inputs[0], &inputs[1], &short, 1e-5, Some(0.1)).is_err());
+    }
+
+    /// With a residual, train-mode BatchNorm gives the bits of the norm, the add and the
+    /// activation, value and every gradient, across parallel tasks and groups; finite
+    /// differences; a residual of another shape is refused.
+    #[test]
+    fn batch_norm_with_a_residual_equals_the_norm_then_the_join() {
+        use crate::model::ops::act::leaky_relu;
+        let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+        let (x, r) = (f32(uniform(&[8, 6, 40, 40], -1.0, 3.0, 200)), f32(uniform(&[8, 6, 40, 40], -2.0, 2.0, 201)));
+        let (w, b) = (f32(uniform(&[6], 0.5, 1.5, 202)), f32(uniform(&[6], -0.5, 0.5, 203)));
+        let inputs = [x, w, b, r];
+        for slope in [0.0, 0.1] {
+            let fused =
+                vjp(&inputs, |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], Some(&t[3]), 2, 1e-5, Some(slope))?.0));
+            let apart = vjp(&inputs, |t| {
+                leaky_relu(&(batch_norm_train(&t[0], &t[1], &t[2], None, 2, 1e-5, None)?.0 + &t[3])?, slope)
+            });
+            assert_eq!(bits(&fused), bits(&apart), "slope {slope}");
+        }
+        let small = |seed| uniform(&[4, 3, 2, 5], -1.0, 1.0, seed);
+        let (w, b) = (uniform(&[3], 0.5, 1.5, 204), uniform(&[3], -0.5, 0.5, 205));
+        check(
+            &[small(206), w, b, small(207)],
+            |t| Ok(batch_norm_train(&t[0], &t[1], &t[2], Some(&t[3]), 2, 1e-5, Some(0.1))?.0),
+            30,
+            1e-6,
+        );
+        let short = inputs[3].narrow(1, 0, 5).unwrap();
+        assert!(batch_norm_train(&inputs[0], &inputs[1], &inputs[2], Some(&short), 2, 1e-5, Some(0.0)).is_err());
     }
 
     /// Values and the input's gradient are broadcast_add's bits, across parallel tasks, for
@@ -901,18 +1013,18 @@ mod tests {
     }
 
     /// With a residual and an activation, the one pass gives the bits of the bias, then the
-    /// add and the leaky ReLU (add_leaky), or the bias and then leaky_relu, in value and in
+    /// add and the leaky ReLU, or the bias and then leaky_relu, in value and in
     /// the gradients of x and r, across parallel tasks; finite differences for the bias too.
     #[test]
     fn channel_bias_act_equals_the_separate_ops_bit_for_bit() {
-        use crate::model::ops::act::{add_leaky, leaky_relu};
+        use crate::model::ops::act::leaky_relu;
         let f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
         let (x, r) = (f32(uniform(&[8, 5, 40, 40], -1.0, 1.0, 191)), f32(uniform(&[8, 5, 40, 40], -1.0, 1.0, 192)));
         let b = f32(uniform(&[5], -1.0, 1.0, 193));
         for slope in [0.0, 0.1] {
             let inputs = [x.clone(), b.clone(), r.clone()];
             let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], Some(&t[2]), Some(slope)));
-            let apart = vjp(&inputs, |t| add_leaky(&channel_bias(&t[0], &t[1])?, &t[2], slope));
+            let apart = vjp(&inputs, |t| leaky_relu(&(channel_bias(&t[0], &t[1])? + &t[2])?, slope));
             assert_eq!(bits(&ours), bits(&apart), "residual, slope {slope}");
             let inputs = [x.clone(), b.clone()];
             let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], None, Some(slope)));
@@ -923,7 +1035,7 @@ mod tests {
         let (xr, rr) = (f32(uniform(&[9000, 7], -1.0, 1.0, 197)), f32(uniform(&[9000, 7], -1.0, 1.0, 198)));
         let inputs = [xr, f32(uniform(&[7], -1.0, 1.0, 199)), rr];
         let ours = vjp(&inputs, |t| channel_bias_act(&t[0], &t[1], Some(&t[2]), Some(0.1)));
-        let apart = vjp(&inputs, |t| add_leaky(&channel_bias(&t[0], &t[1])?, &t[2], 0.1));
+        let apart = vjp(&inputs, |t| leaky_relu(&(channel_bias(&t[0], &t[1])? + &t[2])?, 0.1));
         assert_eq!(bits(&ours), bits(&apart), "rows");
         let small = |seed| uniform(&[2, 3, 4, 5], -1.0, 1.0, seed);
         check(
@@ -952,8 +1064,8 @@ mod tests {
     fn batch_norm_rejects_groups_that_do_not_divide_the_batch() {
         let x = uniform(&[3, 2, 2, 2], -1.0, 1.0, 140);
         let (w, b) = (uniform(&[2], 0.5, 1.5, 141), uniform(&[2], -0.5, 0.5, 142));
-        assert!(batch_norm_train(&x, &w, &b, 2, 1e-5, None).is_err());
-        assert!(batch_norm_train(&x, &w, &b, 0, 1e-5, None).is_err());
-        assert!(batch_norm_train(&x, &uniform(&[3], 0.5, 1.5, 143), &b, 1, 1e-5, None).is_err());
+        assert!(batch_norm_train(&x, &w, &b, None, 2, 1e-5, None).is_err());
+        assert!(batch_norm_train(&x, &w, &b, None, 0, 1e-5, None).is_err());
+        assert!(batch_norm_train(&x, &uniform(&[3], 0.5, 1.5, 143), &b, None, 1, 1e-5, None).is_err());
     }
 }
