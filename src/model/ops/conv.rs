@@ -193,11 +193,16 @@ struct Scratch<T> {
 }
 
 /// The per-image shares of dW added up in image order, so that dW does not depend on how
-/// the images were spread over threads.
+/// the images were spread over threads; in parallel over chunks of elements (16 shares of a
+/// 256-channel layer's transformed dW are 150 MB, summed on one thread before). Each share
+/// is zeroed by the image's own task, for the same reason.
 fn sum_in_order<T: Real>(parts: &[Vec<T>], sum: &mut [T]) {
-    for part in parts {
-        sum.iter_mut().zip(part).for_each(|(a, &b)| *a += b);
-    }
+    const CHUNK: usize = 1 << 14;
+    sum.par_chunks_mut(CHUNK).enumerate().for_each(|(i, s)| {
+        for part in parts {
+            s.iter_mut().zip(&part[i * CHUNK..]).for_each(|(a, &b)| *a += b);
+        }
+    });
 }
 
 /// Which gradients to compute: a constant input (the image) needs no dX.
@@ -325,11 +330,16 @@ impl Kernel2 for ConvBwd {
             cols: vec![T::zero(); if self.need.dw { g.tile_len() } else { 0 }],
             dcols: vec![T::zero(); if self.need.dx { g.tile_len() } else { 0 }],
         };
-        let mut parts: Vec<Vec<T>> = (0..g.b).map(|_| vec![T::zero(); if self.need.dw { nw } else { 0 }]).collect();
-        dx.par_chunks_mut(g.x_len())
-            .zip(parts.par_iter_mut())
+        let share = if self.need.dw { nw } else { 0 };
+        let parts: Vec<Vec<T>> = dx
+            .par_chunks_mut(g.x_len())
             .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
-            .for_each_init(scratch, |s, ((dx, dw), (x, dy))| bwd_image(&g, self.need, &w, BwdIo { x, dy, dx, dw }, s));
+            .map_init(scratch, |s, (dx, (x, dy))| {
+                let mut dw = vec![T::zero(); share];
+                bwd_image(&g, self.need, &w, BwdIo { x, dy, dx, dw: &mut dw }, s);
+                dw
+            })
+            .collect();
         sum_in_order(&parts, dw);
         Ok((out, Shape::from(nx + nw)))
     }

@@ -567,14 +567,18 @@ pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: Bwd
     let BwdIo { x, dy, dx, dw } = io;
     let u = weights(w, t.co, t.ci);
     let (par, nu) = (g.par(), if need.dw { 36 * t.co * t.ci } else { 0 });
-    let mut du: Vec<Vec<T>> = (0..g.b).map(|_| vec![T::zero(); nu]).collect();
-    dx.par_chunks_mut(g.x_len())
-        .zip(du.par_iter_mut())
+    let du: Vec<Vec<T>> = dx
+        .par_chunks_mut(g.x_len())
         .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
-        .for_each_init(
+        .map_init(
             || Scratch::new(&t, need.dx),
-            |s, ((dx, dw), (x, dy))| bwd_image(&t, need, &u, BwdIo { x, dy, dx, dw }, s, par),
-        );
+            |s, (dx, (x, dy))| {
+                let mut dw = vec![T::zero(); nu];
+                bwd_image(&t, need, &u, BwdIo { x, dy, dx, dw: &mut dw }, s, par);
+                dw
+            },
+        )
+        .collect();
     if need.dw {
         let mut sum = vec![T::zero(); nu];
         super::sum_in_order(&du, &mut sum);
