@@ -9,9 +9,11 @@ use super::knn::Knn2;
 use super::procrustes::{signed_svd, weighted_procrustes};
 use super::ransac::{mean_weighted_residual, ransac_with_subsets};
 use super::Matches;
+use crate::model::ops::gather::gather_rows;
 use crate::model::ops::{fwd1, Kernel1, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor, WithDType};
 use nalgebra::Matrix3;
+use std::sync::Arc;
 
 /// The fixed structure of 2k matches (the first k with view-0 queries, then k with view-1
 /// queries, as in [`Matches`]): per match, the query pixel, its two nearest neighbours in the
@@ -122,19 +124,22 @@ pub fn ratio_weights_rows(all: &Tensor, plans: &[(&MatchPlan, [(usize, usize); 2
         }
         valid.extend(m.valid.iter().map(|&v| v as u8 as f32));
     }
-    // Normalising only the gathered rows is the same per-row map. max(‖f‖, 1e-9) is taken as
-    // sqrt(max(‖f‖², 1e-18)) so that a zero row gets gradient 0 (as torch's clamp) instead of 0/0.
-    let unit = |ids: Vec<u32>| -> Result<Tensor> {
-        let len = ids.len();
-        let f = all.index_select(&Tensor::from_vec(ids, len, dev)?, 0)?;
-        f.broadcast_div(&f.sqr()?.sum_keepdim(1)?.maximum(1e-18)?.sqrt()?)
-    };
-    let q = unit(qi)?;
-    let one_minus_cos = |nn: Tensor| -> Result<Tensor> {
-        let cos = (&q - nn)?.sqr()?.sum(1)?.affine(-0.5, 1.0)?;
+    // One gather of the queries' and both neighbours' rows: its backward is one parallel
+    // scatter into a gradient of `all`'s size (an index_select each made three, each a serial
+    // copy of that size). Normalising only the gathered rows is the same per-row map.
+    // max(‖f‖, 1e-9) is taken as sqrt(max(‖f‖², 1e-18)) so that a zero row gets gradient 0 (as
+    // torch's clamp) instead of 0/0.
+    // Second neighbours first, queries last: the gradient's terms are then summed in the
+    // order candle's backward sums them for three separate gathers (the same bits).
+    let len = qi.len();
+    let f = gather_rows(all, &Arc::new([b, a, qi].concat()))?;
+    let f = f.broadcast_div(&f.sqr()?.sum_keepdim(1)?.maximum(1e-18)?.sqrt()?)?;
+    let q = f.narrow(0, 2 * len, len)?;
+    let one_minus_cos = |part: usize| -> Result<Tensor> {
+        let cos = (&q - f.narrow(0, part * len, len)?)?.sqr()?.sum(1)?.affine(-0.5, 1.0)?;
         cos.affine(-1.0, 1.0)?.maximum(1e-9)
     };
-    let (c1, c2) = (one_minus_cos(unit(a)?)?, one_minus_cos(unit(b)?)?);
+    let (c1, c2) = (one_minus_cos(1)?, one_minus_cos(0)?);
     let n = valid.len();
     let valid = Tensor::from_vec(valid, n, dev)?.to_dtype(all.dtype())?;
     (c1 / c2)?.affine(-1.0, 1.0)? * valid
