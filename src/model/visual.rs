@@ -109,7 +109,7 @@ impl Conv2d {
                 let y = self.biased(conv(&self.w)?)?;
                 match (r, act) {
                     (Some(_), None) => candle_core::bail!("a residual join needs its activation"),
-                    _ => bn.forward_add(&y, r, act, ctx),
+                    _ => bn.forward_batch(&y, r, act, ctx),
                 }
             }
         }
@@ -150,32 +150,27 @@ impl BatchNorm {
 
     /// The norm, then a leaky ReLU of slope `act` if given (in batch mode one fused op).
     pub fn forward(&self, x: &Tensor, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_add(x, None, act, ctx)
-    }
-
-    /// act(bn(x) + r), r given; with batch statistics one node ([`batch_norm_train`]).
-    fn forward_add(&self, x: &Tensor, r: Option<&Tensor>, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
-        let (s, c, h, w) = x.dims4()?;
+        let c = x.dim(1)?;
         let per = |t: &Tensor| t.reshape((1, c, 1, 1));
         match ctx.bn {
             BnMode::Eval => {
                 let (scale, shift) = self.eval_affine()?;
                 let y = x.broadcast_mul(&per(&scale)?)?.broadcast_add(&per(&shift)?)?;
-                let y = match r {
-                    Some(r) => (y + r)?,
-                    None => y,
-                };
                 with_act(y, act)
             }
-            BnMode::Batch => {
-                let g = ctx.views_per_pair;
-                let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, r, g, BN_EPS, act)?;
-                if ctx.training {
-                    self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
-                }
-                Ok(y)
-            }
+            BnMode::Batch => self.forward_batch(x, None, act, ctx),
         }
+    }
+
+    /// With batch statistics: act(bn(x) + r), r given, as one node ([`batch_norm_train`]).
+    fn forward_batch(&self, x: &Tensor, r: Option<&Tensor>, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
+        let (s, _, h, w) = x.dims4()?;
+        let g = ctx.views_per_pair;
+        let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, r, g, BN_EPS, act)?;
+        if ctx.training {
+            self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
+        }
+        Ok(y)
     }
 
     /// Running statistics after each view group in turn (momentum 0.1, unbiased variance).

@@ -97,8 +97,8 @@ pub fn ratio_weights_t(f0: &Tensor, f1: &Tensor, m: &MatchPlan) -> Result<Tensor
 
 /// [`ratio_weights_t`] of several plans at once, their weights concatenated in plan order:
 /// plan i's view v is the `views[i][v].1` rows of `all` [R, D] from row `views[i][v].0`. One
-/// gather per role for all of them, so that the backward makes one gradient of `all`
-/// instead of a narrow and a concatenation per pair, each of the batch's full size.
+/// gather of all of them, so that the backward makes one gradient of `all` instead of a
+/// narrow and a concatenation per pair, each of the batch's full size.
 pub fn ratio_weights_rows(all: &Tensor, plans: &[(&MatchPlan, [(usize, usize); 2])]) -> Result<Tensor> {
     let dev = all.device();
     let rows = all.dim(0)?;
@@ -124,9 +124,9 @@ pub fn ratio_weights_rows(all: &Tensor, plans: &[(&MatchPlan, [(usize, usize); 2
         }
         valid.extend(m.valid.iter().map(|&v| v as u8 as f32));
     }
-    // One gather of the queries' and both neighbours' rows: its backward is one parallel
-    // scatter into a gradient of `all`'s size (an index_select each made three, each a serial
-    // copy of that size). Normalising only the gathered rows is the same per-row map.
+    // The queries' and both neighbours' rows in one gather: its backward is one parallel
+    // scatter into a gradient of `all`'s size (an index_select per role made three, each a
+    // serial copy of that size). Normalising only the gathered rows is the same per-row map.
     // max(‖f‖, 1e-9) is taken as sqrt(max(‖f‖², 1e-18)) so that a zero row gets gradient 0 (as
     // torch's clamp) instead of 0/0.
     // Second neighbours first, queries last: the gradient's terms are then summed in the

@@ -167,7 +167,7 @@ pub fn prelu(x: &Tensor, slope: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::ops::gradcheck::{bits, check, uniform};
+    use crate::model::ops::gradcheck::{check, uniform};
     use candle_core::{Device, Var};
 
     #[test]

@@ -192,19 +192,6 @@ struct Scratch<T> {
     dcols: Vec<T>,
 }
 
-/// The per-image shares of dW added up in image order, so that dW does not depend on how
-/// the images were spread over threads; in parallel over chunks of elements (16 shares of a
-/// 256-channel layer's transformed dW are 150 MB, summed on one thread before). Each share
-/// is zeroed by the image's own task, for the same reason.
-fn sum_in_order<T: Real>(parts: &[Vec<T>], sum: &mut [T]) {
-    const CHUNK: usize = 1 << 14;
-    sum.par_chunks_mut(CHUNK).enumerate().for_each(|(i, s)| {
-        for part in parts {
-            s.iter_mut().zip(&part[i * CHUNK..]).for_each(|(a, &b)| *a += b);
-        }
-    });
-}
-
 /// Which gradients to compute: a constant input (the image) needs no dX.
 #[derive(Clone, Copy)]
 struct Need {
@@ -330,6 +317,7 @@ impl Kernel2 for ConvBwd {
             cols: vec![T::zero(); if self.need.dw { g.tile_len() } else { 0 }],
             dcols: vec![T::zero(); if self.need.dx { g.tile_len() } else { 0 }],
         };
+        // Each image's share of dW is zeroed in its own task, not on the calling thread.
         let share = if self.need.dw { nw } else { 0 };
         let parts: Vec<Vec<T>> = dx
             .par_chunks_mut(g.x_len())
@@ -340,7 +328,9 @@ impl Kernel2 for ConvBwd {
                 dw
             })
             .collect();
-        sum_in_order(&parts, dw);
+        if self.need.dw {
+            super::sum_in_order(&parts, dw);
+        }
         Ok((out, Shape::from(nx + nw)))
     }
 }

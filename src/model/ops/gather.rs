@@ -4,7 +4,8 @@
 
 use super::linear::{weight_grad, Weight};
 use super::{
-    by_row_pieces, fwd1, fwd2, gemm_to, par_zeroed, par_zeroed_with, Kernel1, Kernel2, Kernel3, Mat, Out, Real,
+    by_row_pieces, fwd1, fwd2, gemm_to, par_zeroed, par_zeroed_with, sum_in_order, Kernel1, Kernel2, Kernel3, Mat, Out,
+    Real,
 };
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -471,7 +472,6 @@ impl Kernel1 for KpAggregate {
 /// makes dAgg = (dy / counts) W^T a few queries at a time and scatters each piece into dx at
 /// once ([`KpConvBwd`]), so neither the [N, M C] gradient (the largest of a training step,
 /// 0.5 GB at level 0) nor candle's zeroed accumulator for it is ever held.
-#[derive(Clone)]
 struct KpConv {
     agg: KpAggregate,
     counts: Arc<Vec<f32>>,
@@ -559,12 +559,12 @@ impl Kernel2 for KpConvBwd {
         if wo != o || mc != m * c {
             bail!("kp_conv backward: gradient {:?} for weights {:?} of {m} kernel points", sg.dims(), sw.dims());
         }
-        if mc * o == 0 {
+        if n * o * self.rows * c == 0 {
             return Ok((vec![T::zero(); self.rows * c], Shape::from((self.rows, c))));
         }
         // dAgg's rows for queries q0.. are g's rows times W^T, read as [O, M C] from W.
         let (g, wt) = (Mat { data: g, rs: o, cs: 1 }, Mat { data: w, rs: 1, cs: o });
-        assert!(g.fits(n.max(1), o) && wt.fits(o, mc), "kp_conv backward: operands out of bounds");
+        assert!(g.fits(n, o) && wt.fits(o, mc), "kp_conv backward: operands out of bounds");
         let chunk = (DAGG_CHUNK / mc).max(1);
         let per = n.div_ceil(BWD_PARTS).max(1);
         let parts: Vec<Vec<T>> = (0..BWD_PARTS)
@@ -596,16 +596,8 @@ impl Kernel2 for KpConvBwd {
             .collect();
         // Summed into the first range's buffer, the others in range order.
         let mut parts = parts;
-        let rest = parts.split_off(1);
-        let mut dx = parts.pop().expect("BWD_PARTS >= 1");
-        const CHUNK: usize = 1 << 14;
-        dx.par_chunks_mut(CHUNK).enumerate().for_each(|(t, d)| {
-            for part in &rest {
-                for (dv, &pv) in d.iter_mut().zip(&part[t * CHUNK..]) {
-                    *dv += pv;
-                }
-            }
-        });
+        let mut dx = parts.remove(0);
+        sum_in_order(&parts, &mut dx);
         Ok((dx, Shape::from((self.rows, c))))
     }
 }
@@ -692,7 +684,9 @@ impl CustomOp1 for KpAggregate {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::ops::gradcheck::{check, uniform};
+    use crate::model::ops::gradcheck::{bits, check, uniform};
+    use crate::model::ops::linear::linear;
+    use crate::model::ops::SUM_CHUNK;
     use candle_core::Var;
 
     fn idx(v: &[u32]) -> Arc<Vec<u32>> {
@@ -880,8 +874,8 @@ mod tests {
         let ours = kp_conv(&x, op.clone(), &w, counts.clone()).unwrap();
         let agg = x.apply_op1_no_bwd(&op).unwrap();
         let ct = Tensor::from_vec(counts, (n, 1), x.device()).unwrap();
-        let want = super::super::linear::linear(&agg, &w, Weight::InOut).unwrap().broadcast_div(&ct).unwrap();
-        assert_eq!(super::super::gradcheck::bits(&[ours]), super::super::gradcheck::bits(&[want]));
+        let want = linear(&agg, &w, Weight::InOut).unwrap().broadcast_div(&ct).unwrap();
+        assert_eq!(bits(&[ours]), bits(&[want]));
         for c in [1usize, 2] {
             let (n, k, m, o) = (3usize, 2usize, 3usize, 2usize);
             let ids = idx(&[0, 1, 3, 4, 2, 2]);
@@ -966,7 +960,7 @@ mod tests {
                 }
             }
         }
-        assert!(rows * c > 1 << 14 && n / BWD_PARTS > DAGG_CHUNK / (m * c), "a range in one chunk");
+        assert!(rows * c > SUM_CHUNK && n / BWD_PARTS > DAGG_CHUNK / (m * c), "a range in one chunk");
         for (what, got, want) in [("dx", &dx, &want_dx), ("dw", &dw, &want_dw)] {
             let err = got.iter().zip(want).fold(0f64, |e, (a, b)| e.max((a - b).abs()));
             assert!(err < 1e-9, "{what}: max abs difference {err:e}");

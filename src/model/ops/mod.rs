@@ -256,6 +256,23 @@ pub(crate) unsafe fn gemm_sum<T: Real>(dst: *mut T, rs: usize, acc: bool, terms:
     }
 }
 
+/// Elements per task of [`sum_in_order`].
+pub(crate) const SUM_CHUNK: usize = 1 << 14;
+
+/// sum += each of `parts` in turn, every element summing them in that order, so that the
+/// result does not depend on how the parts were spread over threads; in parallel over chunks
+/// of elements (a conv's 16 per-image shares of a 256-channel layer's transformed dW are
+/// 150 MB, summed on one thread before).
+pub(crate) fn sum_in_order<T: Real>(parts: &[Vec<T>], sum: &mut [T]) {
+    use rayon::prelude::*;
+    assert!(parts.iter().all(|p| p.len() == sum.len()), "sum_in_order: parts of another length");
+    sum.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(i, s)| {
+        for part in parts {
+            s.iter_mut().zip(&part[i * SUM_CHUNK..]).for_each(|(a, &b)| *a += b);
+        }
+    });
+}
+
 /// The float type that all of a kernel's arguments share: f32 or f64, else an error.
 fn float_of(args: &[&CpuStorage]) -> Result<DType> {
     let d = args[0].dtype();

@@ -7,8 +7,8 @@
 //! values. BatchNorm [S, C, H, W] is G groups of O = S / G images with I = H W; the instance
 //! norm's [N, C] rows are G = 1, O = N, I = 1.
 //!
-//! Also here, as the other per-row scaling: KPConv's division of its rows by the neighbour
-//! counts ([`div_rows`]).
+//! Also here, as the other per-row scaling: the division of KPConv's output gradient by the
+//! neighbour counts ([`div_rows`]).
 
 use super::act::{act_grad, check_output_mask_slope, leak};
 use super::linear::{self, Weight};
@@ -561,6 +561,9 @@ pub fn batch_norm_train(
     let (y, stats) = match r {
         None => normalise(x, weight, bias, d, eps, act)?,
         Some(r) if r.dims() != x.dims() => bail!("batch_norm_train: a residual of {:?} for {:?}", r.dims(), x.dims()),
+        Some(_) if weight.dims() != [c] || bias.dims() != [c] => {
+            bail!("batch_norm_train: weight {:?} and bias {:?} for {c} channels", weight.dims(), bias.dims())
+        }
         Some(r) => {
             let x = x.contiguous()?;
             let (op, stats) = Normalise::of(&x, d, eps, act, "channel norm")?;
@@ -729,18 +732,17 @@ pub fn channel_bias_act(x: &Tensor, b: &Tensor, r: Option<&Tensor>, act: Option<
     }
 }
 
-/// x [N, C] with row n divided by d[n] (KPConv's normalisation by its neighbour counts): the
-/// bits of candle's broadcast_div, whose backward would also work out the gradient of the
-/// constant divisors, three more [N, C] passes. The backward is the same division.
+/// x [N, C] with row n divided by d[n] (KPConv's output gradient over its neighbour counts):
+/// the bits of candle's broadcast_div.
 struct DivRows(Arc<Vec<f32>>);
 
 impl Kernel1 for DivRows {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
         let n = self.0.len();
-        if shape.dims().len() != 2 || shape.dims()[0] != n || n == 0 {
-            bail!("div_rows: tensor {:?} for {n} divisors", shape.dims());
-        }
-        let c = x.len() / n;
+        let c = match shape.dims() {
+            &[r, c] if r == n => c,
+            d => bail!("div_rows: tensor {d:?} for {n} divisors"),
+        };
         let rows = (TASK_ELEMS / c.max(1)).max(1);
         let out = par_zeroed(x.len(), rows * c, |t, o| {
             let xs = &x[t * rows * c..][..o.len()];
@@ -929,9 +931,8 @@ mod tests {
     }
 
     /// With a residual, the join equals the unary block, the add and the leaky ReLU up to
-    /// rounding (the
-    /// residual is added before the norm's shift), gradients of x, w and r included, and
-    /// matches finite differences; a residual of another shape is refused.
+    /// rounding (the residual is added before the norm's shift), gradients of x, w and r
+    /// included, and matches finite differences; a residual of another shape is refused.
     #[test]
     fn linear_instance_norm_add_equals_the_block_then_the_join() {
         use crate::model::ops::act::leaky_relu;

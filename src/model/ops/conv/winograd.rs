@@ -567,6 +567,7 @@ pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: Bwd
     let BwdIo { x, dy, dx, dw } = io;
     let u = weights(w, t.co, t.ci);
     let (par, nu) = (g.par(), if need.dw { 36 * t.co * t.ci } else { 0 });
+    // Each image's share of dU is zeroed in its own task, not on the calling thread.
     let du: Vec<Vec<T>> = dx
         .par_chunks_mut(g.x_len())
         .zip(x.par_chunks(g.x_len()).zip(dy.par_chunks(g.co * g.np())))
@@ -581,7 +582,7 @@ pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: Bwd
         .collect();
     if need.dw {
         let mut sum = vec![T::zero(); nu];
-        super::sum_in_order(&du, &mut sum);
+        crate::model::ops::sum_in_order(&du, &mut sum);
         dw.copy_from_slice(&weights_adj(&sum, t.co, t.ci));
     }
 }
