@@ -693,6 +693,14 @@ mod tests {
         Arc::new(v.to_vec())
     }
 
+    /// A random neighbour table of n queries with k neighbours among `rows` supports (the
+    /// shadow index included), and influences on m kernel points, a third of them zero.
+    fn random_table(rng: &mut crate::rng::Rng, (n, k, m): (usize, usize, usize), rows: usize) -> (Vec<u32>, Vec<f32>) {
+        let ids = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
+        let infl = (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        (ids, infl)
+    }
+
     /// The rows' signs as candle's f64 cast and row sum give them, across parallel tasks, with
     /// zero rows and a row whose values cancel to exactly 0.
     #[test]
@@ -864,9 +872,7 @@ mod tests {
     fn kp_conv_is_the_aggregation_times_the_weights_over_the_counts() {
         let (n, k, m, c, o, rows) = (2500usize, 4usize, 3usize, 5usize, 7usize, 40usize);
         let mut rng = crate::rng::Rng::new(21);
-        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
-        let infl: Vec<f32> =
-            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let (ids, infl) = random_table(&mut rng, (n, k, m), rows);
         let counts: Vec<f32> = (0..n).map(|i| (i % 5 + 1) as f32).collect();
         let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl), m };
         let f32_of = |t: Tensor| t.to_dtype(candle_core::DType::F32).unwrap();
@@ -892,9 +898,7 @@ mod tests {
     fn kp_aggregate_of_one_channel_has_the_bits_of_the_sparse_sum() {
         let (n, k, m, rows) = (300usize, 9usize, 15usize, 50usize);
         let mut rng = crate::rng::Rng::new(12);
-        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
-        let infl: Vec<f32> =
-            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let (ids, infl) = random_table(&mut rng, (n, k, m), rows);
         let xv: Vec<f32> = (0..rows).map(|_| rng.range(-1.0, 1.0) as f32).collect();
         let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl.clone()), m };
         let x = Tensor::from_vec(xv.clone(), (rows, 1), &candle_core::Device::Cpu).unwrap();
@@ -921,9 +925,7 @@ mod tests {
     fn kp_conv_backward_over_ranges_and_chunks_matches_sequential_sums() {
         let (n, k, m, c, o, rows) = (2000usize, 5usize, 3usize, 64usize, 4usize, 300usize);
         let mut rng = crate::rng::Rng::new(9);
-        let ids: Vec<u32> = (0..n * k).map(|_| rng.below(rows as u64 + 1) as u32).collect();
-        let infl: Vec<f32> =
-            (0..n * k * m).map(|i| if i % 3 == 0 { 0.0 } else { rng.range(0.0, 1.0) as f32 }).collect();
+        let (ids, infl) = random_table(&mut rng, (n, k, m), rows);
         let counts: Vec<f32> = (0..n).map(|i| (i % 3 + 1) as f32).collect();
         let op = KpAggregate { idx: idx(&ids), k, infl: Arc::new(infl.clone()), m };
         let (x, w) = (

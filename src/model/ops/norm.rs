@@ -523,11 +523,23 @@ impl Normalise {
     }
 }
 
-/// Statistics, then the normalisation op holding them.
-fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64, act: Option<f64>) -> Result<(Tensor, Tensor)> {
+/// Statistics, then the normalisation op holding them ([`NormaliseAdd`] with a residual r).
+fn normalise(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    r: Option<&Tensor>,
+    d: Dims,
+    eps: f64,
+    act: Option<f64>,
+) -> Result<(Tensor, Tensor)> {
     let x = x.contiguous()?;
     let (op, stats) = Normalise::of(&x, d, eps, act, "channel norm")?;
-    Ok((x.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?, stats))
+    let y = match r {
+        None => x.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?,
+        Some(r) => x.apply_op3(&Tensor::cat(&[w, b], 0)?, &r.contiguous()?, NormaliseAdd(op))?,
+    };
+    Ok((y, stats))
 }
 
 /// Per-channel normalisation of x [N, C] over all N rows (biased variance, no affine): the
@@ -536,7 +548,7 @@ fn normalise(x: &Tensor, w: &Tensor, b: &Tensor, d: Dims, eps: f64, act: Option<
 pub fn instance_norm_rows(x: &Tensor, eps: f64, act: Option<f64>) -> Result<Tensor> {
     let (n, c) = x.dims2()?;
     let (ones, zeros) = (Tensor::ones(c, x.dtype(), x.device())?, Tensor::zeros(c, x.dtype(), x.device())?);
-    Ok(normalise(x, &ones, &zeros, Dims { g: 1, o: n, c, i: 1 }, eps, act)?.0)
+    Ok(normalise(x, &ones, &zeros, None, Dims { g: 1, o: n, c, i: 1 }, eps, act)?.0)
 }
 
 /// BatchNorm2d of x [S, C, H, W] with batch statistics taken separately for each of `groups`
@@ -557,20 +569,17 @@ pub fn batch_norm_train(
     if groups == 0 || s % groups != 0 {
         bail!("batch_norm_train: {s} images do not split into {groups} groups");
     }
+    if let Some(r) = r {
+        if r.dims() != x.dims() {
+            bail!("batch_norm_train: a residual of {:?} for {:?}", r.dims(), x.dims());
+        }
+        // Concatenated, a weight and bias of the wrong sizes would split at the wrong place.
+        if weight.dims() != [c] || bias.dims() != [c] {
+            bail!("batch_norm_train: weight {:?} and bias {:?} for {c} channels", weight.dims(), bias.dims());
+        }
+    }
     let d = Dims { g: groups, o: s / groups, c, i: h * w };
-    let (y, stats) = match r {
-        None => normalise(x, weight, bias, d, eps, act)?,
-        Some(r) if r.dims() != x.dims() => bail!("batch_norm_train: a residual of {:?} for {:?}", r.dims(), x.dims()),
-        Some(_) if weight.dims() != [c] || bias.dims() != [c] => {
-            bail!("batch_norm_train: weight {:?} and bias {:?} for {c} channels", weight.dims(), bias.dims())
-        }
-        Some(r) => {
-            let x = x.contiguous()?;
-            let (op, stats) = Normalise::of(&x, d, eps, act, "channel norm")?;
-            let wb = Tensor::cat(&[weight, bias], 0)?;
-            (x.apply_op3(&wb, &r.contiguous()?, NormaliseAdd(op))?, stats)
-        }
-    };
+    let (y, stats) = normalise(x, weight, bias, r, d, eps, act)?;
     Ok((y, stats.get(0)?, stats.get(1)?))
 }
 
