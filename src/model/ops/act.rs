@@ -2,7 +2,7 @@
 //! (its mask is x >= 0) and its leaky_relu, built from maximum/minimum, passes both branches
 //! there (1.1 x). Here the masks are x > 0, and each activation is one fused, parallel op.
 
-use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_filled, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -31,11 +31,9 @@ pub(super) fn leak<T: Real>(a: T, x: T, s: T) -> T {
 
 /// out[i] = a[i] where x[i] > 0, else a[i] s, in parallel chunks.
 fn masked<T: Real>(a: &[T], x: &[T], s: T) -> Vec<T> {
-    par_zeroed(a.len(), TASK, |t, o| {
+    par_filled(a.len(), TASK, |t, o| {
         let (a, x) = (&a[t * TASK..][..o.len()], &x[t * TASK..][..o.len()]);
-        for ((o, &a), &x) in o.iter_mut().zip(a).zip(x) {
-            *o = leak(a, x, s);
-        }
+        o.next(a.iter().zip(x).map(|(&a, &x)| leak(a, x, s)));
     })
 }
 

@@ -4,7 +4,7 @@
 //! scatters the gradient back along the same taps.
 
 use super::layout::channel_part;
-use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_filled, par_zeroed, Fill, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// Per output index along one axis: the two input taps and the weight of the second.
@@ -20,16 +20,16 @@ fn taps(n: usize) -> Vec<(usize, usize, f64)> {
 }
 
 /// The x2 interpolation of one H x W plane `p` into `o` (2H x 2W).
-fn up_plane<T: Real>(p: &[T], (th, tw): (&[(usize, usize, f64)], &[(usize, usize, f64)]), o: &mut [T]) {
+fn up_plane<T: Real>(p: &[T], (th, tw): (&[(usize, usize, f64)], &[(usize, usize, f64)]), o: &mut Fill<T>) {
     let w = tw.len() / 2;
-    for (i, &(r0, r1, ly)) in th.iter().enumerate() {
+    for &(r0, r1, ly) in th {
         let (ly, hy) = (T::from_f64(ly), T::from_f64(1.0 - ly));
-        for (j, &(c0, c1, lx)) in tw.iter().enumerate() {
+        o.next(tw.iter().map(|&(c0, c1, lx)| {
             let (lx, hx) = (T::from_f64(lx), T::from_f64(1.0 - lx));
             let top = hx * p[r0 * w + c0] + lx * p[r0 * w + c1];
             let bottom = hx * p[r1 * w + c0] + lx * p[r1 * w + c1];
-            o[i * 2 * w + j] = hy * top + ly * bottom;
-        }
+            hy * top + ly * bottom
+        }));
     }
 }
 
@@ -54,11 +54,13 @@ impl Kernel2 for Up2Cat {
         }
         let (th, tw) = (taps(h), taps(w));
         let (ct, plane) = (cu + cs, 4 * h * w);
-        let out = par_zeroed(s * ct * plane, plane, |q, o| {
+        let out = par_filled(s * ct * plane, plane, |q, o| {
             let (i, c) = (q / ct, q % ct);
             match c < cu {
                 true => up_plane(&x[(i * cu + c) * h * w..][..h * w], (&th, &tw), o),
-                false => o.copy_from_slice(&skip[(i * cs + c - cu) * plane..][..plane]),
+                false => {
+                    o.next(skip[(i * cs + c - cu) * plane..][..plane].iter().copied());
+                }
             }
         });
         Ok((out, Shape::from((s, ct, 2 * h, 2 * w))))

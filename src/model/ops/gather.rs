@@ -4,8 +4,8 @@
 
 use super::linear::{weight_grad, Weight};
 use super::{
-    by_row_pieces, fwd1, fwd2, gemm_to, par_zeroed, par_zeroed_with, sum_in_order, Kernel1, Kernel2, Kernel3, Mat, Out,
-    Real,
+    by_row_pieces, fwd1, fwd2, gemm_to, par_filled, par_zeroed, par_zeroed_with, sum_in_order, Kernel1, Kernel2,
+    Kernel3, Mat, Out, Real,
 };
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
@@ -46,11 +46,12 @@ impl Kernel1 for GatherRows {
             bail!("gather_rows: index {j} beyond the shadow index {m}");
         }
         // Rows of the shadow stay zero.
-        let out = par_zeroed(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
-            for (o, &j) in o.chunks_exact_mut(c.max(1)).zip(&self.idx[t * GATHER_ROWS..]) {
-                if (j as usize) < m {
-                    o.copy_from_slice(&x[j as usize * c..][..c]);
-                }
+        let out = par_filled(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
+            for &j in &self.idx[t * GATHER_ROWS..][..o.len() / c.max(1)] {
+                match (j as usize) < m {
+                    true => o.next(x[j as usize * c..][..c].iter().copied()),
+                    false => o.repeat(T::zero(), c),
+                };
             }
         });
         Ok((out, Shape::from((self.idx.len(), c))))

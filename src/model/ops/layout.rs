@@ -4,7 +4,7 @@
 //! fusion and decoder step), where candle's copies run on one thread while the others wait
 //! (about 5 % of a features run).
 
-use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Real};
+use super::{fwd1, fwd2, par_filled, par_zeroed, Fill, Kernel1, Kernel2, Real};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// Output rows (of A values each) per parallel task: the task reads its input in runs of up
@@ -69,14 +69,13 @@ const CHUNK: usize = 1 << 15;
 /// Fills o, the values from `start` on of a tensor whose outer index runs over rows of
 /// `row` values: position r of a row comes from `src(outer, r)`, a slice that is contiguous up
 /// to the end of the row's part that r is in. Copies run by run.
-fn copy_runs<'a, T: Real>(o: &mut [T], start: usize, row: usize, src: impl Fn(usize, usize) -> &'a [T]) {
-    let mut done = 0;
-    while done < o.len() {
-        let p = start + done;
+fn copy_runs<'a, T: Real>(o: &mut Fill<T>, start: usize, row: usize, src: impl Fn(usize, usize) -> &'a [T]) {
+    let mut p = start;
+    while o.len() > 0 {
         let run = src(p / row, p % row);
-        let n = run.len().min(o.len() - done);
-        o[done..done + n].copy_from_slice(&run[..n]);
-        done += n;
+        let n = run.len().min(o.len());
+        o.next(run[..n].iter().copied());
+        p += n;
     }
 }
 
@@ -96,7 +95,7 @@ impl Kernel2 for Cat1 {
     fn run<T: Real>(&self, a: &[T], sa: &Shape, b: &[T], sb: &Shape) -> Result<(Vec<T>, Shape)> {
         let (n, ca, cb, inner) = cat_dims(sa, sb)?;
         let (la, lb) = (ca * inner, cb * inner);
-        let out = par_zeroed(n * (la + lb), CHUNK, |t, o| {
+        let out = par_filled(n * (la + lb), CHUNK, |t, o| {
             copy_runs(o, t * CHUNK, la + lb, |i, r| match r < la {
                 true => &a[i * la + r..(i + 1) * la],
                 false => &b[i * lb + r - la..(i + 1) * lb],
@@ -137,7 +136,7 @@ impl Kernel1 for Part {
         }
         let inner: usize = d[2..].iter().product();
         let (row, l, off) = (d[1] * inner, self.len * inner, self.from * inner);
-        let out = par_zeroed(d[0] * l, CHUNK, |t, o| {
+        let out = par_filled(d[0] * l, CHUNK, |t, o| {
             copy_runs(o, t * CHUNK, l, |i, r| &x[i * row + off + r..i * row + off + l])
         });
         let mut dims = d.to_vec();

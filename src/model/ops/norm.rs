@@ -12,7 +12,7 @@
 
 use super::act::{act_grad, check_output_mask_slope, leak};
 use super::linear::{self, Weight};
-use super::{fwd1, fwd2, par_zeroed, Kernel1, Kernel2, Kernel3, Real};
+use super::{fwd1, fwd2, par_filled, Kernel1, Kernel2, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -124,7 +124,7 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64;
 
 /// out = k0 u + k1 v + k2 (or, `SHIFT_FIRST`, (k0 u + k2) + k1 v: a norm and then a
 /// residual, as the separate ops round it), with the coefficients k of the value's (g, c),
-/// then a leaky ReLU of slope `act` if one is given (on each slab while it is in cache).
+/// then a leaky ReLU of slope `act` if one is given (on each slab or plane while it is in cache).
 fn channel_affine<T: Real, const SHIFT_FIRST: bool>(
     d: Dims,
     u: &[T],
@@ -138,28 +138,27 @@ fn channel_affine<T: Real, const SHIFT_FIRST: bool>(
     let (slab, per) = (d.c * d.i, d.slabs());
     let task_len = slab * per;
     let act = act.map(T::from_f64);
-    par_zeroed(d.len(), task_len, |task, ot| {
-        let (ut, vt) = (&u[task * task_len..][..ot.len()], &v[task * task_len..][..ot.len()]);
-        let slabs = ot.chunks_exact_mut(slab).zip(ut.chunks_exact(slab)).zip(vt.chunks_exact(slab));
-        for (j, ((os, us), vs)) in slabs.enumerate() {
+    // The activation of values just written (a slab of rows, a plane of a map).
+    let activate = |o: &mut [T]| {
+        if let Some(s) = act {
+            for o in o.iter_mut() {
+                *o = leak(*o, *o, s);
+            }
+        }
+    };
+    par_filled(d.len(), task_len, |task, ot| {
+        let n = ot.len();
+        let (ut, vt) = (&u[task * task_len..][..n], &v[task * task_len..][..n]);
+        for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
             let gc0 = (task * per + j) / d.o * d.c;
             let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
             if d.i == 1 {
-                let vals = os.iter_mut().zip(us.iter().zip(vs));
-                for ((o, (&a, &b)), (&k0, (&k1, &k2))) in vals.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                    *o = f(k0, a, k1, b, k2);
-                }
+                let ks = k0.iter().zip(k1.iter().zip(k2));
+                activate(ot.next(us.iter().zip(vs).zip(ks).map(|((&a, &b), (&k0, (&k1, &k2)))| f(k0, a, k1, b, k2))));
             } else {
-                let planes = os.chunks_exact_mut(d.i).zip(us.chunks_exact(d.i)).zip(vs.chunks_exact(d.i));
-                for (((op, up), vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                    for ((o, &a), &b) in op.iter_mut().zip(up).zip(vp) {
-                        *o = f(k0, a, k1, b, k2);
-                    }
-                }
-            }
-            if let Some(s) = act {
-                for o in os.iter_mut() {
-                    *o = leak(*o, *o, s);
+                let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
+                for ((up, vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                    activate(ot.next(up.iter().zip(vp).map(|(&a, &b)| f(k0, a, k1, b, k2))));
                 }
             }
         }
@@ -617,22 +616,18 @@ impl ChannelBias {
             }
         };
         let (slab, per) = (d.c * d.i, d.slabs());
-        let out = par_zeroed(d.len(), slab * per, |task, ot| {
+        let out = par_filled(d.len(), slab * per, |task, ot| {
             let at = task * slab * per;
             let xt = &x[at..][..ot.len()];
-            for (j, (os, xs)) in ot.chunks_exact_mut(slab).zip(xt.chunks_exact(slab)).enumerate() {
+            for (j, xs) in xt.chunks_exact(slab).enumerate() {
                 let rs = r.map(|r| &r[at + j * slab..][..slab]);
-                let planes = os.chunks_exact_mut(d.i).zip(xs.chunks_exact(d.i)).zip(b);
-                for (k, ((op, xp), &bc)) in planes.enumerate() {
-                    for (o, &v) in op.iter_mut().zip(xp) {
-                        *o = v + bc;
+                match d.i {
+                    1 => finish(ot.next(xs.iter().zip(b).map(|(&v, &bc)| v + bc)), rs),
+                    _ => {
+                        for (k, (xp, &bc)) in xs.chunks_exact(d.i).zip(b).enumerate() {
+                            finish(ot.next(xp.iter().map(|&v| v + bc)), rs.map(|r| &r[k * d.i..][..d.i]));
+                        }
                     }
-                    if d.i > 1 {
-                        finish(op, rs.map(|r| &r[k * d.i..][..d.i]));
-                    }
-                }
-                if d.i == 1 {
-                    finish(os, rs);
                 }
             }
         });
@@ -753,13 +748,11 @@ impl Kernel1 for DivRows {
             d => bail!("div_rows: tensor {d:?} for {n} divisors"),
         };
         let rows = (TASK_ELEMS / c.max(1)).max(1);
-        let out = par_zeroed(x.len(), rows * c, |t, o| {
+        let out = par_filled(x.len(), rows * c, |t, o| {
             let xs = &x[t * rows * c..][..o.len()];
-            for ((or, xr), &d) in o.chunks_exact_mut(c).zip(xs.chunks_exact(c)).zip(&self.0[t * rows..]) {
+            for (xr, &d) in xs.chunks_exact(c).zip(&self.0[t * rows..]) {
                 let d = T::from_f64(d as f64);
-                for (o, &v) in or.iter_mut().zip(xr) {
-                    *o = v / d;
-                }
+                o.next(xr.iter().map(|&v| v / d));
             }
         });
         Ok((out, shape.clone()))
