@@ -43,6 +43,33 @@ pub fn run(which: Which, frames: usize, batch: usize) -> Result<String> {
     }
 }
 
+/// The sgemm rate per core of the machine that issues 5 and 6 set their speed targets on:
+/// the gemm crate's 2048³ f32 product on one thread, 124 GFLOP/s (shared/spec/candle-notes.md).
+pub const TARGET_SGEMM_PER_CORE: f64 = 124.0;
+
+/// This host's sgemm rate per core now, in GFLOP/s: that same 2048³ product, timed on the
+/// calling thread while the pool's other threads idle (about 0.3 s here). The cloud hosts
+/// here ran 2x apart from one minute to the next (docs/BENCHMARKS.md), so the network
+/// benchmarks measure it beside each run.
+pub fn sgemm_rate() -> f64 {
+    use crate::model::ops::{gemm_to, Mat};
+    const N: usize = 2048;
+    let a: Vec<f32> = (0..N * N).map(|i| (i % 17) as f32 * 0.01).collect();
+    // Written before the clock starts, so that no page faults are timed.
+    let mut c = vec![1f32; N * N];
+    let m = Mat { data: &a, rs: N, cs: 1 };
+    let t = Instant::now();
+    // SAFETY: c holds the N x N product (row stride N); both operands are the N x N matrix a.
+    unsafe { gemm_to(c.as_mut_ptr(), N, false, m, m, (N, N, N), gemm::Parallelism::None) };
+    2.0 * (N * N * N) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// A run of `secs` beside a per-core sgemm rate of `rate` GFLOP/s, scaled to the target
+/// machine's: an estimate, as only part of a run is gemm and the other cores go unmeasured.
+pub fn scaled_to_target(secs: f64, rate: f64) -> f64 {
+    secs * rate / TARGET_SGEMM_PER_CORE
+}
+
 fn synth_scene(frames: usize) -> Result<std::path::PathBuf> {
     let dir = std::env::temp_dir().join(format!("mbf-bench-{}", std::process::id()));
     let cfg = SynthConfig { layout: SynthLayout::ThreeDMatch, scenes: 1, frames, seed: 1, ..SynthConfig::default() };

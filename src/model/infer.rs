@@ -91,27 +91,61 @@ pub fn bench_features(runs: usize) -> Result<String> {
         "bench features: one pair, 128x128, level sizes {n:?} per view, {} threads, median of {runs}\n",
         rayon::current_num_threads()
     );
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut rates = Vec::new();
     for variant in ["full", "visual", "geometric"] {
         let cfg = NetConfig::variant(variant).expect("known variant");
         let net = Extractor::load(None, &cfg, BnMode::Eval, 1)?;
         net.features(&frames[0], &frames[1])?;
-        let mut t: Vec<f64> = (0..runs.max(1))
+        // Each run beside the host's sgemm rate, the mean of one just before and one just
+        // after it (the host drifts).
+        let (t, rate): (Vec<f64>, Vec<f64>) = (0..runs.max(1))
             .map(|_| {
+                let rate = crate::bench::sgemm_rate();
                 let s = std::time::Instant::now();
-                net.features(&frames[0], &frames[1]).map(|_| s.elapsed().as_secs_f64())
+                net.features(&frames[0], &frames[1])?;
+                Ok((s.elapsed().as_secs_f64(), 0.5 * (rate + crate::bench::sgemm_rate())))
             })
-            .collect::<Result<_>>()?;
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .unzip();
+        let scaled: Vec<f64> = t.iter().zip(&rate).map(|(&t, &r)| crate::bench::scaled_to_target(t, r)).collect();
         // In order too: on a shared VM the runs can drift (allocator and page warm-up, noise).
         let order: Vec<String> = t.iter().map(|s| format!("{:.0}", s * 1e3)).collect();
-        t.sort_by(f64::total_cmp);
-        let med = t[t.len() / 2];
-        write!(out, "  {variant:<10} {:8.1} ms", med * 1e3).unwrap();
+        let med = median(&t);
+        write!(
+            out,
+            "  {variant:<10} {:8.1} ms (scaled to the target machine: {:6.1} ms)",
+            med * 1e3,
+            median(&scaled) * 1e3
+        )
+        .unwrap();
         if variant == "visual" {
-            let flops = 2.0 * conv_flops(128, false);
-            write!(out, "   ({:.1} GFLOP of convolutions: {:.1} GFLOP/s)", flops / 1e9, flops / med / 1e9).unwrap();
+            let (flops, cores) = (2.0 * conv_flops(128, false), rayon::current_num_threads() as f64);
+            let conv = flops / med / 1e9;
+            let of_sgemm = 100.0 * conv / (cores * median(&rate));
+            write!(
+                out,
+                "   ({:.1} GFLOP of convolutions: {conv:.1} GFLOP/s, {of_sgemm:.0} % of the cores' sgemm rate)",
+                flops / 1e9
+            )
+            .unwrap();
         }
         writeln!(out, "   runs (ms, in order): {}", order.join(" ")).unwrap();
+        rates.extend(rate);
     }
+    let (lo, hi) = rates.iter().fold((f64::INFINITY, 0f64), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+    writeln!(
+        out,
+        "  sgemm per core beside the runs (2048³, one thread): {lo:.0}-{hi:.0} GFLOP/s; target machine {:.0}; scaled = time x rate / {:.0}",
+        crate::bench::TARGET_SGEMM_PER_CORE,
+        crate::bench::TARGET_SGEMM_PER_CORE
+    )
+    .unwrap();
     // Where the full model's time goes: from one named intermediate to the next.
     let net = PointMbf::new(&NetConfig::default(), &Params::seeded(1).frozen_builder(DType::F32))
         .map_err(|e| Error::Invalid(e.to_string()))?;

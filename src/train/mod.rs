@@ -233,10 +233,12 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
     let train = TrainConfig::default();
     let params = Params::seeded(train.seed);
     let net = PointMbf::new(&net_config(&train)?, &params.var_builder(DType::F32)).map_err(|e| candle(e, "network"))?;
-    let mut fwd = Vec::new();
-    let mut bwd = Vec::new();
+    let (mut fwd, mut bwd, mut scaled, mut rates) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut memory = String::new();
     for step in 0..runs.max(1) as u64 + 1 {
+        // The host's sgemm rate beside the step: before, between forward and backward, and
+        // after (the host drifts).
+        let mut rate = crate::bench::sgemm_rate();
         let base = crate::alloc::live();
         crate::alloc::reset_peak();
         let ctx = Ctx::training().profiled();
@@ -244,11 +246,17 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step)?;
         let f = t.elapsed().as_secs_f64();
         let kept = crate::alloc::live().saturating_sub(base);
+        rate += crate::bench::sgemm_rate();
         let t = Instant::now();
         backward(&loss).map_err(|e| candle(e, "backward"))?;
+        let b = t.elapsed().as_secs_f64();
+        drop(loss);
         if step > 0 {
+            let rate = (rate + crate::bench::sgemm_rate()) / 3.0;
             fwd.push(f);
-            bwd.push(t.elapsed().as_secs_f64());
+            bwd.push(b);
+            scaled.push(crate::bench::scaled_to_target(f + b, rate));
+            rates.push(rate);
         }
         memory = memory_profile(&ctx.stages(), kept, crate::alloc::peak().saturating_sub(base));
     }
@@ -256,18 +264,20 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (f, b) = (med(&mut fwd), med(&mut bwd));
+    let (f, b, s, r) = (med(&mut fwd), med(&mut bwd), med(&mut scaled), med(&mut rates));
     // Convolutions: forward once, backward twice (input and weight gradients).
     let conv = 3.0 * 2.0 * batch as f64 * crate::model::infer::conv_flops(128, true);
     Ok(format!(
-        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)",
+        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)\n  sgemm per core beside the steps (2048³, one thread): {r:.0} GFLOP/s (median; target machine {:.0}); the step scaled to the target machine (time x rate / {:.0}): {s:.2} s",
         rayon::current_num_threads(),
         fwd.len(),
         f,
         b,
         f + b,
         conv / 1e9,
-        conv / (f + b) / 1e9
+        conv / (f + b) / 1e9,
+        crate::bench::TARGET_SGEMM_PER_CORE,
+        crate::bench::TARGET_SGEMM_PER_CORE
     ) + &memory)
 }
 
