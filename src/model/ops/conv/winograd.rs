@@ -11,7 +11,7 @@
 //! chunks of tile rows so that a chunk stays in cache between its transforms and gemms.
 
 use super::{gemm_into, BwdIo, Geom, Mat, Need, Real};
-use crate::model::ops::{par_zeroed, par_zeroed_with};
+use crate::model::ops::{par_filled, par_zeroed_with};
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::any::Any;
@@ -150,10 +150,10 @@ fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
             },
         )
         .collect();
-    par_zeroed(36 * n, n, |plane, u| {
-        for (b, blk) in blocks.iter().enumerate() {
+    par_filled(36 * n, n, |plane, u| {
+        for blk in &blocks {
             let kb = blk.len() / 36;
-            u[b * KBLOCK..][..kb].copy_from_slice(&blk[plane * kb..][..kb]);
+            u.next(blk[plane * kb..][..kb].iter().copied());
         }
     })
 }
