@@ -64,6 +64,13 @@ pub fn sgemm_rate() -> f64 {
     2.0 * (N * N * N) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// The median of `v` (the upper of the middle two for an even count); `v` must not be empty.
+pub fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 /// A run of `secs` beside a per-core sgemm rate of `rate` GFLOP/s, scaled to the target
 /// machine's: an estimate, as only part of a run is gemm and the other cores go unmeasured.
 pub fn scaled_to_target(secs: f64, rate: f64) -> f64 {

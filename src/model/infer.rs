@@ -91,11 +91,6 @@ pub fn bench_features(runs: usize) -> Result<String> {
         "bench features: one pair, 128x128, level sizes {n:?} per view, {} threads, median of {runs}\n",
         rayon::current_num_threads()
     );
-    let median = |v: &[f64]| {
-        let mut v = v.to_vec();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     let mut rates = Vec::new();
     for variant in ["full", "visual", "geometric"] {
         let cfg = NetConfig::variant(variant).expect("known variant");
@@ -116,21 +111,21 @@ pub fn bench_features(runs: usize) -> Result<String> {
         let scaled: Vec<f64> = t.iter().zip(&rate).map(|(&t, &r)| crate::bench::scaled_to_target(t, r)).collect();
         // In order too: on a shared VM the runs can drift (allocator and page warm-up, noise).
         let order: Vec<String> = t.iter().map(|s| format!("{:.0}", s * 1e3)).collect();
-        let med = median(&t);
+        let med = crate::bench::median(&t);
         write!(
             out,
             "  {variant:<10} {:8.1} ms (scaled to the target machine: {:6.1} ms)",
             med * 1e3,
-            median(&scaled) * 1e3
+            crate::bench::median(&scaled) * 1e3
         )
         .unwrap();
         if variant == "visual" {
             let (flops, cores) = (2.0 * conv_flops(128, false), rayon::current_num_threads() as f64);
             let conv = flops / med / 1e9;
-            let of_sgemm = 100.0 * conv / (cores * median(&rate));
+            let of_sgemm = 100.0 * conv / (cores * crate::bench::median(&rate));
             write!(
                 out,
-                "   ({:.1} GFLOP of convolutions: {conv:.1} GFLOP/s, {of_sgemm:.0} % of the cores' sgemm rate)",
+                "   ({:.1} GFLOP of convolutions: {conv:.1} GFLOP/s, {of_sgemm:.0} % of {cores} x the sgemm rate per core)",
                 flops / 1e9
             )
             .unwrap();

@@ -238,7 +238,7 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
     for step in 0..runs.max(1) as u64 + 1 {
         // The host's sgemm rate beside the step: before, between forward and backward, and
         // after (the host drifts).
-        let mut rate = crate::bench::sgemm_rate();
+        let rate0 = crate::bench::sgemm_rate();
         let base = crate::alloc::live();
         crate::alloc::reset_peak();
         let ctx = Ctx::training().profiled();
@@ -246,29 +246,29 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step)?;
         let f = t.elapsed().as_secs_f64();
         let kept = crate::alloc::live().saturating_sub(base);
-        rate += crate::bench::sgemm_rate();
+        let rate1 = crate::bench::sgemm_rate();
         let t = Instant::now();
         backward(&loss).map_err(|e| candle(e, "backward"))?;
         let b = t.elapsed().as_secs_f64();
         drop(loss);
         if step > 0 {
-            let rate = (rate + crate::bench::sgemm_rate()) / 3.0;
+            // Each half of the step beside the mean of the rates either side of it.
+            let rate2 = crate::bench::sgemm_rate();
+            let (rf, rb) = (0.5 * (rate0 + rate1), 0.5 * (rate1 + rate2));
             fwd.push(f);
             bwd.push(b);
-            scaled.push(crate::bench::scaled_to_target(f + b, rate));
-            rates.push(rate);
+            scaled.push(crate::bench::scaled_to_target(f, rf) + crate::bench::scaled_to_target(b, rb));
+            rates.push((f * rf + b * rb) / (f + b));
         }
         memory = memory_profile(&ctx.stages(), kept, crate::alloc::peak().saturating_sub(base));
     }
-    let med = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (f, b, s, r) = (med(&mut fwd), med(&mut bwd), med(&mut scaled), med(&mut rates));
+    use crate::bench::median;
+    let (f, b) = (median(&fwd), median(&bwd));
+    let each = |v: &[f64], unit: &str| v.iter().map(|x| format!("{x:.2}{unit}")).collect::<Vec<_>>().join(", ");
     // Convolutions: forward once, backward twice (input and weight gradients).
     let conv = 3.0 * 2.0 * batch as f64 * crate::model::infer::conv_flops(128, true);
     Ok(format!(
-        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)\n  sgemm per core beside the steps (2048³, one thread): {r:.0} GFLOP/s (median; target machine {:.0}); the step scaled to the target machine (time x rate / {:.0}): {s:.2} s",
+        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)\n  sgemm per core beside the steps (2048³, one thread; each step's, time-weighted): {} GFLOP/s (target machine {:.0}); the steps scaled to the target machine (time x rate / {:.0}): {} (median {:.2} s)",
         rayon::current_num_threads(),
         fwd.len(),
         f,
@@ -276,8 +276,11 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         f + b,
         conv / 1e9,
         conv / (f + b) / 1e9,
+        each(&rates, ""),
         crate::bench::TARGET_SGEMM_PER_CORE,
-        crate::bench::TARGET_SGEMM_PER_CORE
+        crate::bench::TARGET_SGEMM_PER_CORE,
+        each(&scaled, " s"),
+        median(&scaled)
     ) + &memory)
 }
 

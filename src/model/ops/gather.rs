@@ -45,7 +45,7 @@ impl Kernel1 for GatherRows {
         if let Some(&j) = self.idx.iter().find(|&&j| j as usize > m) {
             bail!("gather_rows: index {j} beyond the shadow index {m}");
         }
-        // Rows of the shadow stay zero.
+        // Rows of the shadow are zeros.
         let out = par_filled(self.idx.len() * c, GATHER_ROWS * c, |t, o| {
             for &j in &self.idx[t * GATHER_ROWS..][..o.len() / c.max(1)] {
                 match (j as usize) < m {

@@ -14,6 +14,9 @@ pub trait Real: WithDType + num_traits::Float + std::iter::Sum {}
 impl Real for f32 {}
 impl Real for f64 {}
 
+mod fill;
+pub(crate) use fill::{par_filled, Fill};
+
 /// The values of a contiguous CPU argument.
 pub(crate) fn slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     let data = s.as_slice::<T>()?;
@@ -65,64 +68,6 @@ pub(crate) fn par_zeroed_with<T: Real, S>(
     // this, leaving the length 0).
     unsafe { v.set_len(len) };
     v
-}
-
-/// A `len`-long output made in parallel from uninitialised memory, for kernels that write
-/// every value: chunk t (`chunk` values, the last may be shorter) is handed to f(t, fill),
-/// which writes it in order through `fill`. No zeroing pass (the zeroing of outputs that
-/// are then overwritten was ~5 % of a features run on the AMD EPYC Zen 3 host,
-/// docs/BENCHMARKS.md). A chunk that f leaves short panics, so no unwritten value is ever
-/// read.
-pub(crate) fn par_filled<T: Real>(len: usize, chunk: usize, f: impl Fn(usize, &mut Fill<T>) + Sync) -> Vec<T> {
-    use rayon::prelude::*;
-    let mut v: Vec<T> = Vec::with_capacity(len);
-    v.spare_capacity_mut()[..len].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(t, c)| {
-        let mut fill = Fill { rest: c };
-        f(t, &mut fill);
-        assert!(fill.rest.is_empty(), "par_filled: chunk {t} left {} values unwritten", fill.rest.len());
-    });
-    // SAFETY: the chunks cover 0..len and each was written to its end (checked above; a
-    // panic unwinds past this, leaving the length 0).
-    unsafe { v.set_len(len) };
-    v
-}
-
-/// The unwritten rest of a [`par_filled`] chunk; each call writes the next values and
-/// hands them back initialised, for passes in place while they are in cache.
-pub(crate) struct Fill<'a, T> {
-    rest: &'a mut [std::mem::MaybeUninit<T>],
-}
-
-impl<'a, T: Copy> Fill<'a, T> {
-    /// Values still to write.
-    pub fn len(&self) -> usize {
-        self.rest.len()
-    }
-
-    /// Writes all of `vals` next (panics if they overrun the chunk). Inlined, so that the
-    /// caller's loop body is compiled into the write loop and vectorises.
-    #[inline(always)]
-    pub fn next(&mut self, vals: impl ExactSizeIterator<Item = T>) -> &'a mut [T] {
-        let n = vals.len();
-        assert!(n <= self.rest.len(), "par_filled: {n} values for the {} left of a chunk", self.rest.len());
-        let (head, rest) = std::mem::take(&mut self.rest).split_at_mut(n);
-        self.rest = rest;
-        let mut written = 0;
-        for (o, v) in head.iter_mut().zip(vals) {
-            o.write(v);
-            written += 1;
-        }
-        // An ExactSizeIterator may only lie in safe code's view of it: check what it gave.
-        assert_eq!(written, n, "par_filled: an iterator of length {n} gave {written} values");
-        // SAFETY: all n values of head were written just above; MaybeUninit<T> has T's layout.
-        unsafe { &mut *(head as *mut [std::mem::MaybeUninit<T>] as *mut [T]) }
-    }
-
-    /// Writes `n` copies of `v` next.
-    #[inline(always)]
-    pub fn repeat(&mut self, v: T, n: usize) -> &'a mut [T] {
-        self.next(std::iter::repeat_n(v, n))
-    }
 }
 
 /// A read-only strided matrix: element (r, c) at data[r rs + c cs].
@@ -458,36 +403,6 @@ mod tests {
             }
             assert!(one[r * rs + n..(r + 1) * rs].iter().all(|v| v.is_nan()), "row {r}'s gap was written");
         }
-    }
-
-    /// Chunks cover the output in order, the last one short, each written in pieces.
-    #[test]
-    fn par_filled_writes_each_chunk_in_order() {
-        let v: Vec<f64> = super::par_filled(10, 4, |t, fill| {
-            assert_eq!(fill.len(), if t == 2 { 2 } else { 4 }, "chunk {t}");
-            // The values come back writable: the first is set through them.
-            fill.next([f64::NAN].into_iter())[0] = (t * 4) as f64;
-            let n = fill.len();
-            fill.next((1..n + 1).map(|i| (t * 4 + i) as f64));
-        });
-        assert_eq!(v, (0..10).map(|i| i as f64).collect::<Vec<_>>());
-        assert!(super::par_filled::<f32>(0, 4, |_, _| panic!("no chunk of an empty output")).is_empty());
-    }
-
-    #[test]
-    #[should_panic(expected = "left 1 values unwritten")]
-    fn par_filled_panics_on_a_chunk_left_short() {
-        super::par_filled::<f32>(3, 3, |_, fill| {
-            fill.repeat(1.0, 2);
-        });
-    }
-
-    #[test]
-    #[should_panic(expected = "3 values for the 2 left")]
-    fn par_filled_panics_on_a_chunk_overrun() {
-        super::par_filled::<f32>(2, 2, |_, fill| {
-            fill.repeat(1.0, 3);
-        });
     }
 
     /// Every chunk arrives zeroed, the last one short, and the output holds what f wrote.
