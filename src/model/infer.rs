@@ -134,11 +134,10 @@ pub fn bench_features(runs: usize) -> Result<String> {
         rates.extend(rate);
     }
     let (lo, hi) = rates.iter().fold((f64::INFINITY, 0f64), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+    let target = crate::bench::TARGET_SGEMM_PER_CORE;
     writeln!(
         out,
-        "  sgemm per core beside the runs (2048³, one thread): {lo:.0}-{hi:.0} GFLOP/s; target machine {:.0}; scaled = time x rate / {:.0}",
-        crate::bench::TARGET_SGEMM_PER_CORE,
-        crate::bench::TARGET_SGEMM_PER_CORE
+        "  sgemm per core beside the runs (2048³, one thread): {lo:.0}-{hi:.0} GFLOP/s; target machine {target:.0}; scaled = time x rate / {target:.0}"
     )
     .unwrap();
     // Where the full model's time goes: from one named intermediate to the next.

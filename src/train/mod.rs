@@ -267,8 +267,9 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
     let each = |v: &[f64], unit: &str| v.iter().map(|x| format!("{x:.2}{unit}")).collect::<Vec<_>>().join(", ");
     // Convolutions: forward once, backward twice (input and weight gradients).
     let conv = 3.0 * 2.0 * batch as f64 * crate::model::infer::conv_flops(128, true);
+    let target = crate::bench::TARGET_SGEMM_PER_CORE;
     Ok(format!(
-        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)\n  sgemm per core beside the steps (2048³, one thread; each step's, time-weighted): {} GFLOP/s (target machine {:.0}); the steps scaled to the target machine (time x rate / {:.0}): {} (median {:.2} s)",
+        "bench train: one step, batch {batch} pairs at 128x128, {} threads, median of {}: forward {:.2} s, backward {:.2} s, total {:.2} s ({:.0} GFLOP of convolutions in the step: {:.1} GFLOP/s over the whole step)\n  sgemm per core beside the steps (2048³, one thread; each step's, time-weighted): {} GFLOP/s (target machine {target:.0}); the steps scaled to the target machine (time x rate / {target:.0}): {} (median {:.2} s)",
         rayon::current_num_threads(),
         fwd.len(),
         f,
@@ -277,8 +278,6 @@ pub fn bench_step(batch: usize, runs: usize) -> Result<String> {
         conv / 1e9,
         conv / (f + b) / 1e9,
         each(&rates, ""),
-        crate::bench::TARGET_SGEMM_PER_CORE,
-        crate::bench::TARGET_SGEMM_PER_CORE,
         each(&scaled, " s"),
         median(&scaled)
     ) + &memory)
