@@ -33,19 +33,19 @@ impl Simd {
     }
 }
 
-/// Defines `fn name<T: Bound>(args) -> ret` (at most one type parameter, with a single
-/// path as its bound) whose body is compiled twice, for baseline x86-64 and for AVX2, and
-/// runs the AVX2 one where the CPU supports it.
+/// Defines `fn name<T: Bound, ...>(args) -> ret` (type parameters each with a single path
+/// as its bound, closures' `Fn(..) -> ..` included) whose body is compiled twice, for
+/// baseline x86-64 and for AVX2, and runs the AVX2 one where the CPU supports it.
 macro_rules! avx2_dispatch {
-    ($(#[$m:meta])* $vis:vis fn $name:ident $(<$g:ident: $bound:path>)? ($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+    ($(#[$m:meta])* $vis:vis fn $name:ident $(<$($g:ident: $bound:path),+>)? ($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$m])*
-        $vis fn $name $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
+        $vis fn $name $(<$($g: $bound),+>)? ($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
-            fn body $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? $body
+            fn body $(<$($g: $bound),+>)? ($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2")]
-                fn avx2 $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
+                fn avx2 $(<$($g: $bound),+>)? ($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx2") {

@@ -12,7 +12,7 @@
 
 use super::act::{act_grad, check_output_mask_slope, leak};
 use super::linear::{self, Weight};
-use super::{fwd1, fwd2, par_filled, Kernel1, Kernel2, Kernel3, Real};
+use super::{fwd1, fwd2, par_filled, Fill, Kernel1, Kernel2, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -68,26 +68,7 @@ fn channel_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
             let mut acc = [vec![0f64; d.g * d.c], vec![0f64; d.g * d.c]];
             // The per-channel functions, looked up once per task rather than per value.
             let fs: Vec<F> = (0..d.g * d.c).map(&f).collect();
-            for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
-                let gc0 = (task * per + j) / d.o * d.c;
-                let [a0, a1] = &mut acc;
-                let (a0, a1, fs) = (&mut a0[gc0..gc0 + d.c], &mut a1[gc0..gc0 + d.c], &fs[gc0..gc0 + d.c]);
-                if d.i == 1 {
-                    // A row of C values: channels side by side, so the loop runs across them.
-                    for ((a0, a1), (fc, (&x, &y))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(us.iter().zip(vs))) {
-                        let r = fc(x, y);
-                        *a0 += r[0];
-                        *a1 += r[1];
-                    }
-                    continue;
-                }
-                let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
-                for ((a0, a1), (fc, (up, vp))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(planes)) {
-                    let r = plane_sums(up, vp, fc);
-                    *a0 += r[0];
-                    *a1 += r[1];
-                }
-            }
+            task_sums(d, task * per, ut, vt, &fs, &mut acc);
             acc
         })
         .collect();
@@ -101,7 +82,37 @@ fn channel_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
     total
 }
 
+crate::cpu::avx2_dispatch! {
+    /// A task's share of [`channel_sums`]: its slabs of u and v, the first being slab `first`
+    /// of the whole, added into the per-(g, c) sums `acc`. AVX2 takes 4 f64 lanes at a time
+    /// where SSE2 took 2 (the norms were 9 % of a features run).
+    fn task_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(d: Dims, first: usize, ut: &[T], vt: &[T], fs: &[F], acc: &mut [Vec<f64>; 2]) {
+        let slab = d.c * d.i;
+        for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
+            let gc0 = (first + j) / d.o * d.c;
+            let [a0, a1] = acc;
+            let (a0, a1, fs) = (&mut a0[gc0..gc0 + d.c], &mut a1[gc0..gc0 + d.c], &fs[gc0..gc0 + d.c]);
+            if d.i == 1 {
+                // A row of C values: channels side by side, so the loop runs across them.
+                for ((a0, a1), (fc, (&x, &y))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(us.iter().zip(vs))) {
+                    let r = fc(x, y);
+                    *a0 += r[0];
+                    *a1 += r[1];
+                }
+                continue;
+            }
+            let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
+            for ((a0, a1), (fc, (up, vp))) in a0.iter_mut().zip(a1).zip(fs.iter().zip(planes)) {
+                let r = plane_sums(up, vp, fc);
+                *a0 += r[0];
+                *a1 += r[1];
+            }
+        }
+    }
+}
+
 /// The sums of f over one plane, in 8 independent lanes so that the loop vectorises.
+#[inline(always)]
 fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64; 2] {
     let mut lanes = [[0f64; 8]; 2];
     let (uc, vc) = (u.chunks_exact(8), v.chunks_exact(8));
@@ -122,47 +133,68 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64;
     s
 }
 
-/// out = k0 u + k1 v + k2 (or, `SHIFT_FIRST`, (k0 u + k2) + k1 v: a norm and then a
+/// out = k0 u + k1 v + k2 (or, `shift_first`, (k0 u + k2) + k1 v: a norm and then a
 /// residual, as the separate ops round it), with the coefficients k of the value's (g, c),
 /// then a leaky ReLU of slope `act` if one is given (on each slab or plane while it is in cache).
-fn channel_affine<T: Real, const SHIFT_FIRST: bool>(
-    d: Dims,
-    u: &[T],
-    v: &[T],
-    k: &[[f64; 3]],
-    act: Option<f64>,
-) -> Vec<T> {
-    let f = |k0: T, a: T, k1: T, b: T, k2: T| if SHIFT_FIRST { k0 * a + k2 + k1 * b } else { k0 * a + k1 * b + k2 };
+fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], shift_first: bool, act: Option<f64>) -> Vec<T> {
     // One array per coefficient, so that a row of channels is a vector operation.
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
-    let (slab, per) = (d.c * d.i, d.slabs());
-    let task_len = slab * per;
+    let task_len = d.c * d.i * d.slabs();
     let act = act.map(T::from_f64);
-    // The activation of values just written (a slab of rows, a plane of a map).
-    let activate = |o: &mut [T]| {
-        if let Some(s) = act {
-            for o in o.iter_mut() {
-                *o = leak(*o, *o, s);
-            }
-        }
-    };
     par_filled(d.len(), task_len, |task, ot| {
         let n = ot.len();
         let (ut, vt) = (&u[task * task_len..][..n], &v[task * task_len..][..n]);
-        for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
-            let gc0 = (task * per + j) / d.o * d.c;
-            let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
-            if d.i == 1 {
-                let ks = k0.iter().zip(k1.iter().zip(k2));
-                activate(ot.next(us.iter().zip(vs).zip(ks).map(|((&a, &b), (&k0, (&k1, &k2)))| f(k0, a, k1, b, k2))));
-            } else {
-                let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
-                for ((up, vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
-                    activate(ot.next(up.iter().zip(vp).map(|(&a, &b)| f(k0, a, k1, b, k2))));
-                }
+        affine_task(d, task * d.slabs(), [ut, vt], &ks, shift_first, act, ot)
+    })
+}
+
+crate::cpu::avx2_dispatch! {
+    /// A task's share of [`channel_affine`], written through `ot`: its slabs of u and v, the
+    /// first being slab `first` of the whole. AVX2 takes 8 lanes where SSE2 took 2 to 4.
+    fn affine_task<T: Real>(d: Dims, first: usize, uv: [&[T]; 2], ks: &[Vec<T>; 3], shift_first: bool, act: Option<T>, ot: &mut Fill<'_, T>) {
+        match shift_first {
+            true => affine_slabs(d, first, uv, ks, act, ot, |k0, a, k1, b, k2| k0 * a + k2 + k1 * b),
+            false => affine_slabs(d, first, uv, ks, act, ot, |k0, a, k1, b, k2| k0 * a + k1 * b + k2),
+        }
+    }
+}
+
+/// The body of [`affine_task`] for one formula f(k0, u, k1, v, k2).
+#[inline(always)]
+fn affine_slabs<T: Real>(
+    d: Dims,
+    first: usize,
+    [ut, vt]: [&[T]; 2],
+    ks: &[Vec<T>; 3],
+    act: Option<T>,
+    ot: &mut Fill<'_, T>,
+    f: impl Fn(T, T, T, T, T) -> T,
+) {
+    let slab = d.c * d.i;
+    for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
+        let gc0 = (first + j) / d.o * d.c;
+        let [k0, k1, k2] = ks.each_ref().map(|k| &k[gc0..gc0 + d.c]);
+        if d.i == 1 {
+            let ks = k0.iter().zip(k1.iter().zip(k2));
+            next_act(ot, us.iter().zip(vs).zip(ks).map(|((&a, &b), (&k0, (&k1, &k2)))| f(k0, a, k1, b, k2)), act);
+        } else {
+            let planes = us.chunks_exact(d.i).zip(vs.chunks_exact(d.i));
+            for ((up, vp), (&k0, (&k1, &k2))) in planes.zip(k0.iter().zip(k1.iter().zip(k2))) {
+                next_act(ot, up.iter().zip(vp).map(|(&a, &b)| f(k0, a, k1, b, k2)), act);
             }
         }
-    })
+    }
+}
+
+/// Writes `vals` next, each through a leaky ReLU of slope `act` if one is given. The
+/// activation is applied before the store: applied in place after it, the select compiled
+/// for AVX2 to masked stores (`vmaskmovps`), microcoded on AMD Zen (src/cpu.rs).
+#[inline(always)]
+fn next_act<T: Real>(ot: &mut Fill<'_, T>, vals: impl ExactSizeIterator<Item = T>, act: Option<T>) {
+    match act {
+        Some(s) => ot.next(vals.map(|v| leak(v, v, s))),
+        None => ot.next(vals),
+    };
 }
 
 /// Mean and biased variance per (g, c): [2, G, C]. One pass of sums shifted by the plane's
@@ -239,7 +271,7 @@ impl Kernel2 for Affine {
     fn run<T: Real>(&self, u: &[T], su: &Shape, v: &[T], sv: &Shape) -> Result<(Vec<T>, Shape)> {
         self.d.check(su, "channel affine")?;
         self.d.check(sv, "channel affine")?;
-        Ok((channel_affine::<T, false>(self.d, u, v, &self.k, None), su.clone()))
+        Ok((channel_affine(self.d, u, v, &self.k, false, None), su.clone()))
     }
 }
 
@@ -300,10 +332,7 @@ impl Normalise {
                 [scale, r.map_or(0.0, |_| 1.0), WithDType::to_f64(b[gc % self.d.c]) - mean[gc] * scale]
             })
             .collect();
-        let y = match shift_first {
-            true => channel_affine::<T, true>(self.d, x, r.unwrap_or(x), &k, self.act),
-            false => channel_affine::<T, false>(self.d, x, r.unwrap_or(x), &k, self.act),
-        };
+        let y = channel_affine(self.d, x, r.unwrap_or(x), &k, shift_first, self.act);
         Ok((y, sx.clone()))
     }
 }
@@ -601,35 +630,10 @@ impl ChannelBias {
             bail!("channel bias: a residual of {} values for {:?}", r.map_or(0, |r| r.len()), sx.dims());
         }
         let act = self.act.map(T::from_f64);
-        // The residual and the activation of values just written (a plane of a map, a slab of
-        // rows), while they are in cache: a map's slab of all channels is megabytes.
-        let finish = |o: &mut [T], r: Option<&[T]>| {
-            if let Some(r) = r {
-                for (o, &v) in o.iter_mut().zip(r) {
-                    *o = *o + v;
-                }
-            }
-            if let Some(s) = act {
-                for o in o.iter_mut() {
-                    *o = leak(*o, *o, s);
-                }
-            }
-        };
         let (slab, per) = (d.c * d.i, d.slabs());
         let out = par_filled(d.len(), slab * per, |task, ot| {
             let at = task * slab * per;
-            let xt = &x[at..][..ot.len()];
-            for (j, xs) in xt.chunks_exact(slab).enumerate() {
-                let rs = r.map(|r| &r[at + j * slab..][..slab]);
-                match d.i {
-                    1 => finish(ot.next(xs.iter().zip(b).map(|(&v, &bc)| v + bc)), rs),
-                    _ => {
-                        for (k, (xp, &bc)) in xs.chunks_exact(d.i).zip(b).enumerate() {
-                            finish(ot.next(xp.iter().map(|&v| v + bc)), rs.map(|r| &r[k * d.i..][..d.i]));
-                        }
-                    }
-                }
-            }
+            bias_task(d, &x[at..][..ot.len()], b, r.map(|r| &r[at..][..ot.len()]), act, ot)
         });
         Ok((out, sx.clone()))
     }
@@ -704,6 +708,29 @@ impl candle_core::CustomOp1 for ChannelSum {
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         fwd1(self, s, l)
+    }
+}
+
+crate::cpu::avx2_dispatch! {
+    /// A task's share of [`ChannelBias`]: act(x + b (+ r)) of its slabs of x (and of r),
+    /// each value written once, activated before the store (see [`next_act`]).
+    fn bias_task<T: Real>(d: Dims, xt: &[T], b: &[T], rt: Option<&[T]>, act: Option<T>, ot: &mut Fill<'_, T>) {
+        let slab = d.c * d.i;
+        for (j, xs) in xt.chunks_exact(slab).enumerate() {
+            let rs = rt.map(|r| &r[j * slab..][..slab]);
+            match (d.i, rs) {
+                (1, None) => next_act(ot, xs.iter().zip(b).map(|(&v, &bc)| v + bc), act),
+                (1, Some(rs)) => next_act(ot, xs.iter().zip(b).zip(rs).map(|((&v, &bc), &r)| v + bc + r), act),
+                _ => {
+                    for (k, (xp, &bc)) in xs.chunks_exact(d.i).zip(b).enumerate() {
+                        match rs {
+                            None => next_act(ot, xp.iter().map(|&v| v + bc), act),
+                            Some(rs) => next_act(ot, xp.iter().zip(&rs[k * d.i..][..d.i]).map(|(&v, &r)| v + bc + r), act),
+                        }
+                    }
+                }
+            }
+        }
     }
 }
 
