@@ -48,6 +48,17 @@ impl Linear {
         self.biased(linear_cat(a, b, &self.w, Arrange::Rows)?)
     }
 
+    /// forward of cat1(nearest_upsample(x, fine), skip): the up-sampled part's product is
+    /// taken on x's coarse rows and then up-sampled, the same sums up to rounding (as in
+    /// [`linear_cat`]) with its products cut by the ratio of the levels' sizes (3.3x at u0,
+    /// 4.9x at u1: 1.7 of a features pass's 27 GFLOP of dense layers).
+    pub fn forward_up_cat(&self, x: &Tensor, fine: &Level, skip: &Tensor) -> Result<Tensor> {
+        let (ca, cb) = (x.dim(1)?, skip.dim(1)?);
+        let coarse = linear(x, &self.w.narrow(1, 0, ca)?, Weight::OutIn)?;
+        let y = (nearest_upsample(&coarse, fine)? + linear(skip, &self.w.narrow(1, ca, cb)?, Weight::OutIn)?)?;
+        self.biased(y)
+    }
+
     fn biased(&self, y: Tensor) -> Result<Tensor> {
         match &self.b {
             Some(b) => channel_bias(&y, b),
@@ -80,6 +91,11 @@ impl Unary {
     /// forward of cat1(a, b) for rows a and b, without building the concatenation.
     pub fn forward_cat(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
         instance_norm(&self.lin.forward_cat(a, b)?, self.relu)
+    }
+
+    /// forward of cat1(nearest_upsample(x, fine), skip) ([`Linear::forward_up_cat`]).
+    pub fn forward_up_cat(&self, x: &Tensor, fine: &Level, skip: &Tensor) -> Result<Tensor> {
+        instance_norm(&self.lin.forward_up_cat(x, fine, skip)?, self.relu)
     }
 }
 
@@ -298,5 +314,39 @@ mod tests {
             }
         }
         assert!(nonzero > 0, "no influence above 0: the test checks nothing but zeros");
+    }
+
+    /// The product of the up-sampled part taken on the coarse rows equals the layer on the
+    /// built concatenation, a fine point without a coarse one (the shadow index) included.
+    #[test]
+    fn up_cat_equals_the_layer_on_the_upsampled_concatenation() {
+        let mut rng = crate::rng::Rng::new(8);
+        let mut t = |dims: (usize, usize)| {
+            let v: Vec<f64> = (0..dims.0 * dims.1).map(|_| rng.range(-1.0, 1.0)).collect();
+            Tensor::from_vec(v, dims, &candle_core::Device::Cpu).unwrap()
+        };
+        let (coarse, fine, ca, cb, o) = (5, 9, 6, 4, 3);
+        let (x, skip) = (t((coarse, ca)), t((fine, cb)));
+        let lin = Linear { w: t((o, ca + cb)), b: Some(t((1, o)).flatten_all().unwrap()) };
+        let empty = Table { idx: Arc::new(vec![]), width: 1 };
+        let up = vec![4, 0, 0, 2, 5, 1, 3, 3, 4];
+        let lv = Level {
+            points: vec![[0.0; 3]; fine],
+            conv: empty.clone(),
+            pool: None,
+            up: Some(Arc::new(up.clone())),
+            p2i: Arc::new(vec![]),
+            i2p: empty,
+        };
+        let ours = lin.forward_up_cat(&x, &lv, &skip).unwrap().to_vec2::<f64>().unwrap();
+        let want = lin.forward_cat(&nearest_upsample(&x, &lv).unwrap(), &skip).unwrap().to_vec2::<f64>().unwrap();
+        for (r, (a, b)) in ours.iter().zip(&want).enumerate() {
+            for (j, (a, b)) in a.iter().zip(b).enumerate() {
+                assert!((a - b).abs() < 1e-12, "row {r} (coarse {}) output {j}: {a} vs {b}", up[r]);
+            }
+        }
+        // Row 4 has no coarse point: the skip part and the bias alone.
+        let alone = lin.forward_cat(&Tensor::zeros((fine, ca), DType::F64, x.device()).unwrap(), &skip).unwrap();
+        assert!((ours[4][0] - alone.to_vec2::<f64>().unwrap()[4][0]).abs() < 1e-12);
     }
 }

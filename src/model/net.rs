@@ -4,7 +4,7 @@
 
 use super::batch::NetBatch;
 use super::fusion::{image_rows, G2v, V2g};
-use super::kpconv::{nearest_upsample, Linear, Resnetb, Simple, Unary};
+use super::kpconv::{Linear, Resnetb, Simple, Unary};
 use super::ops::gather::gather_rows;
 use super::ops::layout::cat1;
 use super::visual::{ConvBlock, Layer, UpBlock};
@@ -187,7 +187,7 @@ impl PointMbf {
             fi = Some(y);
         }
         if let (Some(g), Some(x), Some(skip)) = (&self.geometric, fp.as_ref(), skip_p1.as_ref()) {
-            let y = g.up0.forward_cat(&nearest_upsample(x, &lv[1])?, skip)?;
+            let y = g.up0.forward_up_cat(x, &lv[1], skip)?;
             ctx.record("up0.pcd.dec1", &y);
             fp = Some(y);
         }
@@ -205,7 +205,7 @@ impl PointMbf {
         };
         let pix = match (self.geometric.as_ref().and_then(|g| g.up1.as_ref()), fp.as_ref(), skip_p0.as_ref()) {
             (Some(up1), Some(x), Some(skip)) => {
-                let y = up1.forward_cat(&nearest_upsample(x, &lv[0])?, skip)?;
+                let y = up1.forward_up_cat(x, &lv[0], skip)?;
                 ctx.record("up1.pcd.dec3", &y);
                 Some(gather_rows(&y, &lv[0].p2i)?)
             }
