@@ -39,7 +39,7 @@ impl G2v {
         let mapped = self.unary.forward(&gather_rows(feat_p, &lv.p2i)?)?;
         ctx.record(&format!("{tag}.p2i.unary"), &mapped);
         // The 1x1 conv of [image, mapped], reading the pixel rows as they are.
-        let fused = self.conv.forward_bn_by(&self.bn, Some(0.0), None, ctx, |w| {
+        let fused = self.conv.forward_bn_by(&self.bn, Some(0.0), None, ctx, |w, _| {
             linear_cat(feat_i, &mapped, &w.flatten_from(1)?, Arrange::Planes)
         })?;
         ctx.record(&format!("{tag}.p2i.fused"), &fused);

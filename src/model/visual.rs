@@ -3,10 +3,12 @@
 
 use super::ops::act::{leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x_cat;
+use super::ops::conv::{conv2d, conv2d_prepared, Prepared};
 use super::ops::norm::{batch_norm_train, channel_bias, channel_bias_act};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
+use std::sync::{Arc, OnceLock};
 
 /// 2-D convolution weights (+ optional bias), PyTorch layout [out, in, kh, kw].
 pub struct Conv2d {
@@ -14,6 +16,16 @@ pub struct Conv2d {
     b: Option<Tensor>,
     stride: usize,
     pad: usize,
+    /// For a layer of constants (a frozen builder's, for inference; none of its tensors a
+    /// variable): its eval-mode weights and shift, BatchNorm folded in, and their conv
+    /// transform, kept from the first eval pass. A frozen builder's tensors are never trained.
+    frozen: Option<Frozen>,
+}
+
+#[derive(Default)]
+struct Frozen {
+    eval: OnceLock<(Tensor, Tensor)>,
+    prepared: Arc<Prepared>,
 }
 
 /// y, then a leaky ReLU of slope `act` if given.
@@ -56,11 +68,12 @@ impl Conv2d {
             )?),
             false => None,
         };
-        Ok(Conv2d { w, b, stride, pad: k / 2 })
+        let frozen = (!w.is_variable() && b.as_ref().is_none_or(|b| !b.is_variable())).then(Frozen::default);
+        Ok(Conv2d { w, b, stride, pad: k / 2, frozen })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.biased(super::ops::conv::conv2d(x, &self.w, self.stride, self.pad)?)
+        self.biased(conv2d(x, &self.w, self.stride, self.pad)?)
     }
 
     fn biased(&self, y: Tensor) -> Result<Tensor> {
@@ -75,38 +88,58 @@ impl Conv2d {
     /// weights and its shift into the bias, so that the output is passed over once (the bias)
     /// instead of twice or, with a conv bias, three times.
     pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_bn_by(bn, act, None, ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
+        self.forward_bn_by(bn, act, None, ctx, |w, p| self.conv(x, w, p))
+    }
+
+    fn conv(&self, x: &Tensor, w: &Tensor, prepared: Option<&Arc<Prepared>>) -> Result<Tensor> {
+        match prepared {
+            Some(p) => conv2d_prepared(x, w, self.stride, self.pad, p),
+            None => conv2d(x, w, self.stride, self.pad),
+        }
     }
 
     /// act(bn(conv x) + r): a ResNet block's join (with running statistics in the same pass
     /// as the folded norm's shift).
     pub fn forward_bn_add(&self, x: &Tensor, bn: &BatchNorm, r: &Tensor, act: f64, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_bn_by(bn, Some(act), Some(r), ctx, |w| super::ops::conv::conv2d(x, w, self.stride, self.pad))
+        self.forward_bn_by(bn, Some(act), Some(r), ctx, |w, p| self.conv(x, w, p))
     }
 
     /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
-    /// (this layer's, or BN-scaled ones: for a 1x1 conv of a concatenation never built), and
-    /// the residual r, when given, added before the activation.
+    /// (this layer's, or BN-scaled ones: for a 1x1 conv of a concatenation never built) and,
+    /// for a frozen layer in eval mode, the place to keep their transform; the residual r,
+    /// when given, added before the activation. `bn` is the layer's own, the same every call.
     pub fn forward_bn_by(
         &self,
         bn: &BatchNorm,
         act: Option<f64>,
         r: Option<&Tensor>,
         ctx: &Ctx,
-        conv: impl Fn(&Tensor) -> Result<Tensor>,
+        conv: impl Fn(&Tensor, Option<&Arc<Prepared>>) -> Result<Tensor>,
     ) -> Result<Tensor> {
         match ctx.bn {
             BnMode::Eval => {
-                let (scale, shift) = bn.eval_affine()?;
-                let w = self.w.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
-                let shift = match &self.b {
-                    Some(b) => ((b * &scale)? + shift)?,
-                    None => shift,
+                let fold = || -> Result<(Tensor, Tensor)> {
+                    let (scale, shift) = bn.eval_affine()?;
+                    let w = self.w.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+                    let shift = match &self.b {
+                        Some(b) => ((b * &scale)? + shift)?,
+                        None => shift,
+                    };
+                    Ok((w, shift))
                 };
-                channel_bias_act(&conv(&w)?, &shift, r, act)
+                let ((w, shift), prepared) = match self.frozen.as_ref().filter(|_| bn.is_frozen()) {
+                    Some(f) => {
+                        if f.eval.get().is_none() {
+                            let _ = f.eval.set(fold()?);
+                        }
+                        (f.eval.get().cloned().expect("set just above"), Some(&f.prepared))
+                    }
+                    None => (fold()?, None),
+                };
+                channel_bias_act(&conv(&w, prepared)?, &shift, r, act)
             }
             BnMode::Batch => {
-                let y = self.biased(conv(&self.w)?)?;
+                let y = self.biased(conv(&self.w, None)?)?;
                 match (r, act) {
                     (Some(_), None) => candle_core::bail!("a residual join needs its activation"),
                     _ => bn.forward_batch(&y, r, act, ctx),
@@ -139,6 +172,11 @@ impl BatchNorm {
             mean: vb.get_with_hints(c, "running_mean", Init::Const(0.0))?.detach(),
             var: vb.get_with_hints(c, "running_var", Init::Const(1.0))?.detach(),
         })
+    }
+
+    /// Whether its parameters are constants (see [`Conv2d`]'s `frozen`).
+    fn is_frozen(&self) -> bool {
+        !self.weight.is_variable() && !self.bias.is_variable()
     }
 
     /// Eval mode's per-channel scale and shift: y = x scale + shift.
@@ -331,6 +369,40 @@ mod tests {
                 let (a, b) = (grads[0].get(&v).unwrap(), grads[1].get(&v).unwrap());
                 assert!(max((a - b).unwrap()) < 1e-12 * max(b.clone()), "{name}, bias {bias}");
             }
+        }
+    }
+
+    /// A layer of constants keeps its folded weights and their Winograd transform from the
+    /// first eval pass, and every pass gives the bits of the same layer of variables, which
+    /// keeps nothing; the cache follows no other input.
+    #[test]
+    fn frozen_layers_keep_their_eval_weights_with_the_same_bits() {
+        let named = [
+            ("c.weight", uniform(&[4, 3, 3, 3], -1.0, 1.0, 11)),
+            ("n.weight", uniform(&[4], 0.5, 2.0, 12)),
+            ("n.bias", uniform(&[4], -1.0, 1.0, 13)),
+            ("n.running_mean", uniform(&[4], -1.0, 1.0, 14)),
+            ("n.running_var", uniform(&[4], 0.1, 3.0, 15)),
+        ];
+        let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
+        let layer = |vb: VarBuilder| {
+            (
+                Conv2d::new(3, 4, 3, 1, false, ConvInit::Default, &vb.pp("c")).unwrap(),
+                BatchNorm::new(4, &vb.pp("n")).unwrap(),
+            )
+        };
+        let (frozen, free) = (layer(params.frozen_builder(DType::F64)), layer(params.var_builder(DType::F64)));
+        assert!(frozen.0.frozen.is_some() && free.0.frozen.is_none());
+        let ctx = Ctx::inference(BnMode::Eval);
+        let bits = |t: Tensor| {
+            t.flatten_all().unwrap().to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        for seed in [16, 17] {
+            // 8 x 8: a 3x3 stride-1 layer of that size takes the Winograd path.
+            let x = uniform(&[2, 3, 8, 8], -1.0, 1.0, seed);
+            let want = bits(free.0.forward_bn(&x, &free.1, Some(0.0), &ctx).unwrap());
+            assert_eq!(bits(frozen.0.forward_bn(&x, &frozen.1, Some(0.0), &ctx).unwrap()), want, "input {seed}");
+            assert!(frozen.0.frozen.as_ref().unwrap().eval.get().is_some(), "kept after the first pass");
         }
     }
 }

@@ -8,6 +8,8 @@ use super::{fwd2, par_zeroed, par_zeroed_with, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
+use std::any::Any;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 mod winograd;
@@ -239,10 +241,26 @@ fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], io: BwdIo<T>, s: &mut Scrat
     }
 }
 
-#[derive(Clone, Copy)]
+/// What a layer whose weights never change keeps of them between passes: their Winograd
+/// transform, made on first use (in the pass's float type). Making it was about 2 % of a
+/// features pass.
+#[derive(Default)]
+pub struct Prepared(OnceLock<Box<dyn Any + Send + Sync>>);
+
+impl Prepared {
+    /// The transform of w [Co, Ci, 3, 3], made now if this is the first call; None (made
+    /// afresh by the caller) if the first call was in the other float type.
+    fn winograd<T: Real>(&self, w: &[T], co: usize, ci: usize) -> Option<&[T]> {
+        let u = self.0.get_or_init(|| Box::new(winograd::weights(w, co, ci))).downcast_ref::<Vec<T>>()?;
+        Some(u).filter(|u| u.len() == 36 * co * ci).map(|u| u.as_slice())
+    }
+}
+
+#[derive(Clone)]
 struct Conv {
     stride: usize,
     pad: usize,
+    prepared: Option<Arc<Prepared>>,
 }
 
 impl Kernel2 for Conv {
@@ -250,7 +268,12 @@ impl Kernel2 for Conv {
         let g = Geom::new(sx, sw, self.stride, self.pad)?;
         let shape = Shape::from((g.b, g.co, g.ho, g.wo));
         if g.winograd() {
-            return Ok((winograd::forward(&g, winograd::Tiles::new(&g), x, w), shape));
+            let t = winograd::Tiles::new(&g);
+            let y = match self.prepared.as_ref().and_then(|p| p.winograd(w, g.co, g.ci)) {
+                Some(u) => winograd::forward(&g, t, x, u),
+                None => winograd::forward(&g, t, x, &winograd::weights(w, g.co, g.ci)),
+            };
+            return Ok((y, shape));
         }
         let y = par_zeroed_with(
             g.b * g.co * g.np(),
@@ -274,7 +297,7 @@ impl CustomOp2 for Conv {
         if !need.dx && !need.dw {
             return Ok((None, None));
         }
-        let op = ConvBwd { conv: *self, w: w.detach(), need };
+        let op = ConvBwd { conv: self.clone(), w: w.detach(), need };
         // Both gradients come out of one pass, concatenated: [dX flat, dW flat].
         let flat = dy.contiguous()?.apply_op2_no_bwd(x, &op)?;
         let nx = x.elem_count();
@@ -346,7 +369,13 @@ impl CustomOp2 for ConvBwd {
 
 /// conv2d(x [B, Ci, H, W], w [Co, Ci, k, k]) with `stride` and `pad`, f32 or f64.
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad })
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: None })
+}
+
+/// [`conv2d`] whose weights' transform is kept in `prepared` from the first call: the
+/// caller passes the same w with it every time.
+pub fn conv2d_prepared(x: &Tensor, w: &Tensor, stride: usize, pad: usize, prepared: &Arc<Prepared>) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: Some(prepared.clone()) })
 }
 
 /// The network's conv layers at 128 x 128 input (reference.md 3.1, 3.3):

@@ -122,7 +122,7 @@ const KBLOCK: usize = 512;
 /// the 9 taps of a block as planes, their rows through G, then the columns. Blocks run in
 /// parallel (the transform of the largest layer took ~5 ms on the calling thread while the
 /// workers waited); each element's arithmetic is the same as in one serial pass.
-fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
+pub(super) fn weights<T: Real>(w: &[T], co: usize, ci: usize) -> Vec<T> {
     let n = co * ci;
     let blocks: Vec<Vec<T>> = (0..n.div_ceil(KBLOCK))
         .into_par_iter()
@@ -548,16 +548,15 @@ fn bwd_image<T: Real>(t: &Tiles, need: Need, u: &[T], io: BwdIo<T>, s: &mut Bufs
     }
 }
 
-/// y [B, Co, H, W] of the convolution of x [B, Ci, H, W] with w [Co, Ci, 3, 3], stride 1,
-/// pad 1; images in parallel, as the im2col path.
-pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], w: &[T]) -> Vec<T> {
-    let u = weights(w, t.co, t.ci);
+/// y [B, Co, H, W] of the convolution of x [B, Ci, H, W] with the weights whose transform
+/// ([`weights`]) is u, stride 1, pad 1; images in parallel, as the im2col path.
+pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], u: &[T]) -> Vec<T> {
     let par = g.par();
     par_zeroed_with(
         g.b * g.co * g.np(),
         g.co * g.np(),
         || Scratch::new(&t, false),
-        |s, b, yb| fwd_image(&t, &u, &x[b * g.x_len()..][..g.x_len()], yb, s, par),
+        |s, b, yb| fwd_image(&t, u, &x[b * g.x_len()..][..g.x_len()], yb, s, par),
     )
 }
 
@@ -636,7 +635,7 @@ mod tests {
             for rows in (1..=all.th).rev() {
                 let t = Tiles { rows, ..all };
                 poison_spares();
-                let y = forward(&g, t, &xs, &ws);
+                let y = forward(&g, t, &xs, &weights(&ws, co, ci));
                 let (mut dx, mut dw) = (vec![0f64; xs.len()], vec![0f64; ws.len()]);
                 let (xv, dy) = (&xs[..], &cot[..]);
                 poison_spares();
