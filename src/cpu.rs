@@ -1,7 +1,8 @@
 //! Run-time CPU dispatch. The crate builds for baseline x86-64 (SSE2), so that its binary
 //! runs anywhere; hot kernels also exist for AVX2 and AVX-512F and are picked by what the
 //! CPU has ([`Simd::detect`]), and the hottest plain loops (image filters, KPConv's
-//! influences and aggregation) are compiled for AVX2 too ([`avx2_dispatch!`]). In the
+//! influences and aggregation, the norms, the Winograd transforms) are compiled for AVX2 too
+//! ([`avx2_dispatch!`]). In the
 //! latter only the instruction set changes: Rust never contracts a * b + c into an FMA, so
 //! both versions compute the same bits. Check the AVX2 code of a select loop for masked
 //! stores (`vmaskmovps`): they are microcoded on AMD Zen, and a gather-max so compiled ran

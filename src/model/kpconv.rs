@@ -54,6 +54,9 @@ impl Linear {
     /// 4.9x at u1: 1.7 of a features pass's 27 GFLOP of dense layers).
     pub fn forward_up_cat(&self, x: &Tensor, fine: &Level, skip: &Tensor) -> Result<Tensor> {
         let (ca, cb) = (x.dim(1)?, skip.dim(1)?);
+        if ca + cb != self.w.dim(1)? {
+            candle_core::bail!("linear: {ca} + {cb} input channels for a weight {:?}", self.w.dims());
+        }
         let coarse = linear(x, &self.w.narrow(1, 0, ca)?, Weight::OutIn)?;
         let y = (nearest_upsample(&coarse, fine)? + linear(skip, &self.w.narrow(1, ca, cb)?, Weight::OutIn)?)?;
         self.biased(y)
@@ -317,17 +320,20 @@ mod tests {
     }
 
     /// The product of the up-sampled part taken on the coarse rows equals the layer on the
-    /// built concatenation, a fine point without a coarse one (the shadow index) included.
+    /// built concatenation, a fine point without a coarse one (the shadow index) included, in
+    /// value and in the gradients of both inputs and of the weight and bias; a weight of
+    /// another width is refused.
     #[test]
     fn up_cat_equals_the_layer_on_the_upsampled_concatenation() {
+        use candle_core::Var;
         let mut rng = crate::rng::Rng::new(8);
         let mut t = |dims: (usize, usize)| {
             let v: Vec<f64> = (0..dims.0 * dims.1).map(|_| rng.range(-1.0, 1.0)).collect();
-            Tensor::from_vec(v, dims, &candle_core::Device::Cpu).unwrap()
+            Var::from_tensor(&Tensor::from_vec(v, dims, &candle_core::Device::Cpu).unwrap()).unwrap()
         };
         let (coarse, fine, ca, cb, o) = (5, 9, 6, 4, 3);
-        let (x, skip) = (t((coarse, ca)), t((fine, cb)));
-        let lin = Linear { w: t((o, ca + cb)), b: Some(t((1, o)).flatten_all().unwrap()) };
+        let (x, skip, w, b, cot) = (t((coarse, ca)), t((fine, cb)), t((o, ca + cb)), t((1, o)), t((fine, o)));
+        let lin = Linear { w: w.as_tensor().clone(), b: Some(b.as_tensor().flatten_all().unwrap()) };
         let empty = Table { idx: Arc::new(vec![]), width: 1 };
         let up = vec![4, 0, 0, 2, 5, 1, 3, 3, 4];
         let lv = Level {
@@ -338,15 +344,23 @@ mod tests {
             p2i: Arc::new(vec![]),
             i2p: empty,
         };
-        let ours = lin.forward_up_cat(&x, &lv, &skip).unwrap().to_vec2::<f64>().unwrap();
-        let want = lin.forward_cat(&nearest_upsample(&x, &lv).unwrap(), &skip).unwrap().to_vec2::<f64>().unwrap();
+        let ways = [
+            lin.forward_up_cat(&x, &lv, &skip).unwrap(),
+            lin.forward_cat(&nearest_upsample(&x, &lv).unwrap(), &skip).unwrap(),
+        ];
+        let (ours, want) = (ways[0].to_vec2::<f64>().unwrap(), ways[1].to_vec2::<f64>().unwrap());
         for (r, (a, b)) in ours.iter().zip(&want).enumerate() {
             for (j, (a, b)) in a.iter().zip(b).enumerate() {
                 assert!((a - b).abs() < 1e-12, "row {r} (coarse {}) output {j}: {a} vs {b}", up[r]);
             }
         }
-        // Row 4 has no coarse point: the skip part and the bias alone.
-        let alone = lin.forward_cat(&Tensor::zeros((fine, ca), DType::F64, x.device()).unwrap(), &skip).unwrap();
-        assert!((ours[4][0] - alone.to_vec2::<f64>().unwrap()[4][0]).abs() < 1e-12);
+        let grads: Vec<_> =
+            ways.iter().map(|y| (y * cot.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap()).collect();
+        for (name, v) in [("x", &x), ("skip", &skip), ("w", &w), ("b", &b)] {
+            let (a, e) = (grads[0].get(v).expect(name), grads[1].get(v).expect(name));
+            let d = (a - e).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+            assert!(d < 1e-12, "gradient of {name}: {d}");
+        }
+        assert!(lin.forward_up_cat(&x, &lv, &skip.narrow(1, 0, cb - 1).unwrap()).is_err(), "a narrower skip");
     }
 }

@@ -50,7 +50,9 @@ impl Params {
 
     /// A builder for inference: the same tensors, detached, so that no op records a graph and
     /// each intermediate is freed as soon as the forward moves past it (with variables, the
-    /// whole forward stays alive until its output is dropped).
+    /// whole forward stays alive until its output is dropped). The detached tensors share the
+    /// variables' storage, and a network built from them keeps values derived from them (its
+    /// conv layers' folded weights and transforms): do not train these params while it lives.
     pub fn frozen_builder(self: &Arc<Params>, dtype: DType) -> VarBuilder<'static> {
         VarBuilder::from_backend(Box::new(Backend { params: self.clone(), frozen: true }), dtype, Device::Cpu)
     }

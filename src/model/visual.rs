@@ -18,13 +18,15 @@ pub struct Conv2d {
     pad: usize,
     /// For a layer of constants (a frozen builder's, for inference; none of its tensors a
     /// variable): its eval-mode weights and shift, BatchNorm folded in, and their conv
-    /// transform, kept from the first eval pass. A frozen builder's tensors are never trained.
+    /// transform, kept from the first eval pass (see `Params::frozen_builder`).
     frozen: Option<Frozen>,
 }
 
 #[derive(Default)]
 struct Frozen {
-    eval: OnceLock<(Tensor, Tensor)>,
+    /// The folded weights and shift, and the name of the norm folded in: with any other norm
+    /// (a caller's mistake) the layer folds afresh and keeps nothing.
+    eval: OnceLock<(String, Tensor, Tensor)>,
     prepared: Arc<Prepared>,
 }
 
@@ -107,8 +109,8 @@ impl Conv2d {
     /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
     /// (this layer's, or BN-scaled ones: for a 1x1 conv of a concatenation never built) and,
     /// for a frozen layer in eval mode, the place to keep their transform; the residual r,
-    /// when given, added before the activation. `bn` is the layer's own, the same every call.
-    pub fn forward_bn_by(
+    /// when given, added before the activation.
+    pub(crate) fn forward_bn_by(
         &self,
         bn: &BatchNorm,
         act: Option<f64>,
@@ -127,13 +129,19 @@ impl Conv2d {
                     };
                     Ok((w, shift))
                 };
-                let ((w, shift), prepared) = match self.frozen.as_ref().filter(|_| bn.is_frozen()) {
-                    Some(f) => {
-                        if f.eval.get().is_none() {
-                            let _ = f.eval.set(fold()?);
-                        }
-                        (f.eval.get().cloned().expect("set just above"), Some(&f.prepared))
+                let kept = |f: &Frozen| -> Result<Option<(Tensor, Tensor)>> {
+                    if f.eval.get().is_none() {
+                        let (w, shift) = fold()?;
+                        let _ = f.eval.set((bn.name.clone(), w, shift));
                     }
+                    let (name, w, shift) = f.eval.get().expect("set just above");
+                    Ok((*name == bn.name).then(|| (w.clone(), shift.clone())))
+                };
+                let ((w, shift), prepared) = match self.frozen.as_ref().filter(|_| bn.is_frozen()) {
+                    Some(f) => match kept(f)? {
+                        Some(ws) => (ws, Some(&f.prepared)),
+                        None => (fold()?, None),
+                    },
                     None => (fold()?, None),
                 };
                 channel_bias_act(&conv(&w, prepared)?, &shift, r, act)
@@ -374,35 +382,45 @@ mod tests {
 
     /// A layer of constants keeps its folded weights and their Winograd transform from the
     /// first eval pass, and every pass gives the bits of the same layer of variables, which
-    /// keeps nothing; the cache follows no other input.
+    /// keeps nothing; the cache follows no other input, and a norm other than the one folded
+    /// in is folded afresh.
     #[test]
     fn frozen_layers_keep_their_eval_weights_with_the_same_bits() {
         let named = [
             ("c.weight", uniform(&[4, 3, 3, 3], -1.0, 1.0, 11)),
+            ("c.bias", uniform(&[4], -1.0, 1.0, 18)),
             ("n.weight", uniform(&[4], 0.5, 2.0, 12)),
             ("n.bias", uniform(&[4], -1.0, 1.0, 13)),
             ("n.running_mean", uniform(&[4], -1.0, 1.0, 14)),
             ("n.running_var", uniform(&[4], 0.1, 3.0, 15)),
+            ("m.weight", uniform(&[4], 0.5, 2.0, 19)),
+            ("m.bias", uniform(&[4], -1.0, 1.0, 20)),
+            ("m.running_mean", uniform(&[4], -1.0, 1.0, 21)),
+            ("m.running_var", uniform(&[4], 0.1, 3.0, 22)),
         ];
         let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
-        let layer = |vb: VarBuilder| {
-            (
-                Conv2d::new(3, 4, 3, 1, false, ConvInit::Default, &vb.pp("c")).unwrap(),
-                BatchNorm::new(4, &vb.pp("n")).unwrap(),
-            )
-        };
-        let (frozen, free) = (layer(params.frozen_builder(DType::F64)), layer(params.var_builder(DType::F64)));
-        assert!(frozen.0.frozen.is_some() && free.0.frozen.is_none());
         let ctx = Ctx::inference(BnMode::Eval);
         let bits = |t: Tensor| {
             t.flatten_all().unwrap().to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         };
-        for seed in [16, 17] {
-            // 8 x 8: a 3x3 stride-1 layer of that size takes the Winograd path.
-            let x = uniform(&[2, 3, 8, 8], -1.0, 1.0, seed);
-            let want = bits(free.0.forward_bn(&x, &free.1, Some(0.0), &ctx).unwrap());
-            assert_eq!(bits(frozen.0.forward_bn(&x, &frozen.1, Some(0.0), &ctx).unwrap()), want, "input {seed}");
-            assert!(frozen.0.frozen.as_ref().unwrap().eval.get().is_some(), "kept after the first pass");
+        for bias in [true, false] {
+            let layer = |vb: VarBuilder| {
+                let conv = Conv2d::new(3, 4, 3, 1, bias, ConvInit::Default, &vb.pp("c")).unwrap();
+                (conv, BatchNorm::new(4, &vb.pp("n")).unwrap(), BatchNorm::new(4, &vb.pp("m")).unwrap())
+            };
+            let (frozen, free) = (layer(params.frozen_builder(DType::F64)), layer(params.var_builder(DType::F64)));
+            let kept = frozen.0.frozen.as_ref().expect("a layer of constants");
+            assert!(free.0.frozen.is_none(), "a layer of variables keeps nothing");
+            for seed in [16, 17] {
+                // 8 x 8: a 3x3 stride-1 layer of that size takes the Winograd path.
+                let x = uniform(&[2, 3, 8, 8], -1.0, 1.0, seed);
+                let want = bits(free.0.forward_bn(&x, &free.1, Some(0.0), &ctx).unwrap());
+                assert_eq!(bits(frozen.0.forward_bn(&x, &frozen.1, Some(0.0), &ctx).unwrap()), want, "input {seed}");
+                assert!(kept.eval.get().is_some() && kept.prepared.is_kept(), "kept after the first pass");
+                let other = bits(free.0.forward_bn(&x, &free.2, Some(0.0), &ctx).unwrap());
+                assert_ne!(other, want, "the other norm changes the output");
+                assert_eq!(bits(frozen.0.forward_bn(&x, &frozen.2, Some(0.0), &ctx).unwrap()), other, "other norm");
+            }
         }
     }
 }

@@ -242,17 +242,31 @@ fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], io: BwdIo<T>, s: &mut Scrat
 }
 
 /// What a layer whose weights never change keeps of them between passes: their Winograd
-/// transform, made on first use (in the pass's float type). Making it was about 2 % of a
-/// features pass.
+/// transform, made on first use. Making it was about 2 % of a features pass.
 #[derive(Default)]
-pub struct Prepared(OnceLock<Box<dyn Any + Send + Sync>>);
+pub(crate) struct Prepared(OnceLock<Box<dyn Any + Send + Sync>>);
 
 impl Prepared {
-    /// The transform of w [Co, Ci, 3, 3], made now if this is the first call; None (made
-    /// afresh by the caller) if the first call was in the other float type.
-    fn winograd<T: Real>(&self, w: &[T], co: usize, ci: usize) -> Option<&[T]> {
-        let u = self.0.get_or_init(|| Box::new(winograd::weights(w, co, ci))).downcast_ref::<Vec<T>>()?;
-        Some(u).filter(|u| u.len() == 36 * co * ci).map(|u| u.as_slice())
+    /// The transform of w [Co, Ci, 3, 3], made now if this is the first call. Made outside
+    /// the cell (two first calls may both make it; one is kept): the transform runs on the
+    /// pool, and a worker waiting inside a cell's initialiser could be handed a task that
+    /// waits on the same cell.
+    fn winograd<T: Real>(&self, w: &[T], co: usize, ci: usize) -> Result<&[T]> {
+        if self.0.get().is_none() {
+            let _ = self.0.set(Box::new(winograd::weights(w, co, ci)));
+        }
+        let kept = self.0.get().and_then(|u| u.downcast_ref::<Vec<T>>());
+        match kept {
+            Some(u) if u.len() == 36 * co * ci => Ok(u),
+            _ => {
+                bail!("conv2d: the kept weight transform is not of this layer's {co} x {ci} weights in this float type")
+            }
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn is_kept(&self) -> bool {
+        self.0.get().is_some()
     }
 }
 
@@ -269,8 +283,8 @@ impl Kernel2 for Conv {
         let shape = Shape::from((g.b, g.co, g.ho, g.wo));
         if g.winograd() {
             let t = winograd::Tiles::new(&g);
-            let y = match self.prepared.as_ref().and_then(|p| p.winograd(w, g.co, g.ci)) {
-                Some(u) => winograd::forward(&g, t, x, u),
+            let y = match &self.prepared {
+                Some(p) => winograd::forward(&g, t, x, p.winograd(w, g.co, g.ci)?),
                 None => winograd::forward(&g, t, x, &winograd::weights(w, g.co, g.ci)),
             };
             return Ok((y, shape));
@@ -374,7 +388,13 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tenso
 
 /// [`conv2d`] whose weights' transform is kept in `prepared` from the first call: the
 /// caller passes the same w with it every time.
-pub fn conv2d_prepared(x: &Tensor, w: &Tensor, stride: usize, pad: usize, prepared: &Arc<Prepared>) -> Result<Tensor> {
+pub(crate) fn conv2d_prepared(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: usize,
+    prepared: &Arc<Prepared>,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: Some(prepared.clone()) })
 }
 

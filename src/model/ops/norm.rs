@@ -85,8 +85,11 @@ fn channel_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
 crate::cpu::avx2_dispatch! {
     /// A task's share of [`channel_sums`]: its slabs of u and v, the first being slab `first`
     /// of the whole, added into the per-(g, c) sums `acc`. AVX2 takes 4 f64 lanes at a time
-    /// where SSE2 took 2 (the norms were 9 % of a features run).
-    fn task_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(d: Dims, first: usize, ut: &[T], vt: &[T], fs: &[F], acc: &mut [Vec<f64>; 2]) {
+    /// where SSE2 took 2 (the norms were 9 % of a features run's samples on
+    /// the Zen 3 host).
+    fn task_sums<T: Real, F: Fn(T, T) -> [f64; 2]>(
+        d: Dims, first: usize, ut: &[T], vt: &[T], fs: &[F], acc: &mut [Vec<f64>; 2],
+    ) {
         let slab = d.c * d.i;
         for (j, (us, vs)) in ut.chunks_exact(slab).zip(vt.chunks_exact(slab)).enumerate() {
             let gc0 = (first + j) / d.o * d.c;
@@ -135,7 +138,7 @@ fn plane_sums<T: Real>(u: &[T], v: &[T], f: &impl Fn(T, T) -> [f64; 2]) -> [f64;
 
 /// out = k0 u + k1 v + k2 (or, `shift_first`, (k0 u + k2) + k1 v: a norm and then a
 /// residual, as the separate ops round it), with the coefficients k of the value's (g, c),
-/// then a leaky ReLU of slope `act` if one is given (on each slab or plane while it is in cache).
+/// then a leaky ReLU of slope `act` if one is given (on each value before it is stored).
 fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], shift_first: bool, act: Option<f64>) -> Vec<T> {
     // One array per coefficient, so that a row of channels is a vector operation.
     let ks: [Vec<T>; 3] = std::array::from_fn(|j| k.iter().map(|k| T::from_f64(k[j])).collect());
@@ -144,17 +147,20 @@ fn channel_affine<T: Real>(d: Dims, u: &[T], v: &[T], k: &[[f64; 3]], shift_firs
     par_filled(d.len(), task_len, |task, ot| {
         let n = ot.len();
         let (ut, vt) = (&u[task * task_len..][..n], &v[task * task_len..][..n]);
-        affine_task(d, task * d.slabs(), [ut, vt], &ks, shift_first, act, ot)
+        affine_task(d, task * d.slabs(), ut, vt, &ks, shift_first, act, ot)
     })
 }
 
 crate::cpu::avx2_dispatch! {
     /// A task's share of [`channel_affine`], written through `ot`: its slabs of u and v, the
     /// first being slab `first` of the whole. AVX2 takes 8 lanes where SSE2 took 2 to 4.
-    fn affine_task<T: Real>(d: Dims, first: usize, uv: [&[T]; 2], ks: &[Vec<T>; 3], shift_first: bool, act: Option<T>, ot: &mut Fill<'_, T>) {
+    fn affine_task<T: Real>(
+        d: Dims, first: usize, ut: &[T], vt: &[T], ks: &[Vec<T>; 3], shift_first: bool, act: Option<T>,
+        ot: &mut Fill<'_, T>,
+    ) {
         match shift_first {
-            true => affine_slabs(d, first, uv, ks, act, ot, |k0, a, k1, b, k2| k0 * a + k2 + k1 * b),
-            false => affine_slabs(d, first, uv, ks, act, ot, |k0, a, k1, b, k2| k0 * a + k1 * b + k2),
+            true => affine_slabs(d, first, [ut, vt], ks, act, ot, |k0, a, k1, b, k2| k0 * a + k2 + k1 * b),
+            false => affine_slabs(d, first, [ut, vt], ks, act, ot, |k0, a, k1, b, k2| k0 * a + k1 * b + k2),
         }
     }
 }
@@ -714,7 +720,9 @@ impl candle_core::CustomOp1 for ChannelSum {
 crate::cpu::avx2_dispatch! {
     /// A task's share of [`ChannelBias`]: act(x + b (+ r)) of its slabs of x (and of r),
     /// each value written once, activated before the store (see [`next_act`]).
-    fn bias_task<T: Real>(d: Dims, xt: &[T], b: &[T], rt: Option<&[T]>, act: Option<T>, ot: &mut Fill<'_, T>) {
+    fn bias_task<T: Real>(
+        d: Dims, xt: &[T], b: &[T], rt: Option<&[T]>, act: Option<T>, ot: &mut Fill<'_, T>,
+    ) {
         let slab = d.c * d.i;
         for (j, xs) in xt.chunks_exact(slab).enumerate() {
             let rs = rt.map(|r| &r[j * slab..][..slab]);

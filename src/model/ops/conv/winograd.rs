@@ -564,6 +564,7 @@ pub(super) fn forward<T: Real>(g: &Geom, t: Tiles, x: &[T], u: &[T]) -> Vec<T> {
 /// apart and they are summed in image order, so that dW does not depend on the threads.
 pub(super) fn backward<T: Real>(g: &Geom, t: Tiles, need: Need, w: &[T], io: BwdIo<T>) {
     let BwdIo { x, dy, dx, dw } = io;
+    // Made here, not kept as the forward's may be: a trained layer's weights change each step.
     let u = weights(w, t.co, t.ci);
     let (par, nu) = (g.par(), if need.dw { 36 * t.co * t.ci } else { 0 });
     // Each image's share of dU is zeroed in its own task, not on the calling thread.
