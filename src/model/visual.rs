@@ -4,6 +4,7 @@
 use super::ops::act::{leaky_relu, prelu};
 use super::ops::bilinear::upsample_bilinear2x_cat;
 use super::ops::conv::{conv2d, conv2d_prepared, Prepared};
+use super::ops::kept;
 use super::ops::norm::{batch_norm_train, channel_bias, channel_bias_act};
 use super::{BnMode, Ctx};
 use candle_core::{DType, Device, Result, Tensor};
@@ -90,20 +91,13 @@ impl Conv2d {
     /// weights and its shift into the bias, so that the output is passed over once (the bias)
     /// instead of twice or, with a conv bias, three times.
     pub fn forward_bn(&self, x: &Tensor, bn: &BatchNorm, act: Option<f64>, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_bn_by(bn, act, None, ctx, |w, p| self.conv(x, w, p))
-    }
-
-    fn conv(&self, x: &Tensor, w: &Tensor, prepared: Option<&Arc<Prepared>>) -> Result<Tensor> {
-        match prepared {
-            Some(p) => conv2d_prepared(x, w, self.stride, self.pad, p),
-            None => conv2d(x, w, self.stride, self.pad),
-        }
+        self.forward_bn_by(bn, act, None, ctx, |w, p| conv2d_prepared(x, w, self.stride, self.pad, p))
     }
 
     /// act(bn(conv x) + r): a ResNet block's join (with running statistics in the same pass
     /// as the folded norm's shift).
     pub fn forward_bn_add(&self, x: &Tensor, bn: &BatchNorm, r: &Tensor, act: f64, ctx: &Ctx) -> Result<Tensor> {
-        self.forward_bn_by(bn, Some(act), Some(r), ctx, |w, p| self.conv(x, w, p))
+        self.forward_bn_by(bn, Some(act), Some(r), ctx, |w, p| conv2d_prepared(x, w, self.stride, self.pad, p))
     }
 
     /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
@@ -129,19 +123,13 @@ impl Conv2d {
                     };
                     Ok((w, shift))
                 };
-                let kept = |f: &Frozen| -> Result<Option<(Tensor, Tensor)>> {
-                    if f.eval.get().is_none() {
-                        let (w, shift) = fold()?;
-                        let _ = f.eval.set((bn.name.clone(), w, shift));
-                    }
-                    let (name, w, shift) = f.eval.get().expect("set just above");
-                    Ok((*name == bn.name).then(|| (w.clone(), shift.clone())))
-                };
-                let ((w, shift), prepared) = match self.frozen.as_ref().filter(|_| bn.is_frozen()) {
-                    Some(f) => match kept(f)? {
-                        Some(ws) => (ws, Some(&f.prepared)),
-                        None => (fold()?, None),
-                    },
+                let mut keeps = None;
+                if let Some(f) = self.frozen.as_ref().filter(|_| bn.is_frozen()) {
+                    let (name, w, shift) = kept(&f.eval, || fold().map(|(w, shift)| (bn.name.clone(), w, shift)))?;
+                    keeps = (*name == bn.name).then(|| ((w.clone(), shift.clone()), &f.prepared));
+                }
+                let ((w, shift), prepared) = match keeps {
+                    Some((ws, p)) => (ws, Some(p)),
                     None => (fold()?, None),
                 };
                 channel_bias_act(&conv(&w, prepared)?, &shift, r, act)
@@ -342,20 +330,28 @@ mod tests {
     use crate::model::ops::gradcheck::uniform;
     use crate::model::params::Params;
 
+    /// A BatchNorm's four tensors of `c` channels under `prefix`, drawn with seeds `seed`..`seed + 3`.
+    fn norm_params(prefix: &str, c: usize, seed: u64) -> [(String, Tensor); 4] {
+        [("weight", 0.5, 2.0), ("bias", -1.0, 1.0), ("running_mean", -1.0, 1.0), ("running_var", 0.1, 3.0)]
+            .into_iter()
+            .zip(seed..)
+            .map(|((name, lo, hi), s)| (format!("{prefix}.{name}"), uniform(&[c], lo, hi, s)))
+            .collect::<Vec<_>>()
+            .try_into()
+            .expect("four tensors")
+    }
+
     /// With running statistics, the folded conv + norm is the conv followed by the norm, in
     /// value and in the gradients of the conv's and the norm's parameters, with and without a
     /// conv bias.
     #[test]
     fn folded_eval_norm_equals_conv_then_norm() {
-        let named = [
-            ("c.weight", uniform(&[5, 3, 3, 3], -1.0, 1.0, 1)),
-            ("c.bias", uniform(&[5], -1.0, 1.0, 2)),
-            ("n.weight", uniform(&[5], 0.5, 2.0, 3)),
-            ("n.bias", uniform(&[5], -1.0, 1.0, 4)),
-            ("n.running_mean", uniform(&[5], -1.0, 1.0, 5)),
-            ("n.running_var", uniform(&[5], 0.1, 3.0, 6)),
+        let mut named = vec![
+            ("c.weight".to_string(), uniform(&[5, 3, 3, 3], -1.0, 1.0, 1)),
+            ("c.bias".into(), uniform(&[5], -1.0, 1.0, 2)),
         ];
-        let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
+        named.extend(norm_params("n", 5, 3));
+        let params = Params::from_tensors(named.into_iter().collect());
         let vb = params.var_builder(DType::F64);
         let bn = BatchNorm::new(5, &vb.pp("n")).unwrap();
         let (x, cot) = (uniform(&[2, 3, 6, 7], -1.0, 1.0, 7), uniform(&[2, 5, 6, 7], -1.0, 1.0, 8));
@@ -386,19 +382,13 @@ mod tests {
     /// in is folded afresh.
     #[test]
     fn frozen_layers_keep_their_eval_weights_with_the_same_bits() {
-        let named = [
-            ("c.weight", uniform(&[4, 3, 3, 3], -1.0, 1.0, 11)),
-            ("c.bias", uniform(&[4], -1.0, 1.0, 18)),
-            ("n.weight", uniform(&[4], 0.5, 2.0, 12)),
-            ("n.bias", uniform(&[4], -1.0, 1.0, 13)),
-            ("n.running_mean", uniform(&[4], -1.0, 1.0, 14)),
-            ("n.running_var", uniform(&[4], 0.1, 3.0, 15)),
-            ("m.weight", uniform(&[4], 0.5, 2.0, 19)),
-            ("m.bias", uniform(&[4], -1.0, 1.0, 20)),
-            ("m.running_mean", uniform(&[4], -1.0, 1.0, 21)),
-            ("m.running_var", uniform(&[4], 0.1, 3.0, 22)),
+        let mut named = vec![
+            ("c.weight".to_string(), uniform(&[4, 3, 3, 3], -1.0, 1.0, 11)),
+            ("c.bias".into(), uniform(&[4], -1.0, 1.0, 18)),
         ];
-        let params = Params::from_tensors(named.iter().map(|(n, t)| (n.to_string(), t.clone())).collect());
+        named.extend(norm_params("n", 4, 12));
+        named.extend(norm_params("m", 4, 19));
+        let params = Params::from_tensors(named.into_iter().collect());
         let ctx = Ctx::inference(BnMode::Eval);
         let bits = |t: Tensor| {
             t.flatten_all().unwrap().to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()

@@ -4,7 +4,7 @@
 //! (shared/spec/candle-notes.md 3a). The stride-1, pad-1 3x3 layers, most of the network's
 //! arithmetic, take Winograd's algorithm instead ([`winograd`]).
 
-use super::{fwd2, par_zeroed, par_zeroed_with, Kernel2, Mat, Real};
+use super::{fwd2, kept, par_zeroed, par_zeroed_with, Kernel2, Mat, Real};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -247,16 +247,10 @@ fn bwd_image<T: Real>(g: &Geom, need: Need, w: &[T], io: BwdIo<T>, s: &mut Scrat
 pub(crate) struct Prepared(OnceLock<Box<dyn Any + Send + Sync>>);
 
 impl Prepared {
-    /// The transform of w [Co, Ci, 3, 3], made now if this is the first call. Made outside
-    /// the cell (two first calls may both make it; one is kept): the transform runs on the
-    /// pool, and a worker waiting inside a cell's initialiser could be handed a task that
-    /// waits on the same cell.
+    /// The transform of w [Co, Ci, 3, 3], made now if this is the first call ([`kept`]).
     fn winograd<T: Real>(&self, w: &[T], co: usize, ci: usize) -> Result<&[T]> {
-        if self.0.get().is_none() {
-            let _ = self.0.set(Box::new(winograd::weights(w, co, ci)));
-        }
-        let kept = self.0.get().and_then(|u| u.downcast_ref::<Vec<T>>());
-        match kept {
+        let made = kept(&self.0, || Ok(Box::new(winograd::weights(w, co, ci)) as Box<dyn Any + Send + Sync>))?;
+        match made.downcast_ref::<Vec<T>>() {
             Some(u) if u.len() == 36 * co * ci => Ok(u),
             _ => {
                 bail!("conv2d: the kept weight transform is not of this layer's {co} x {ci} weights in this float type")
@@ -383,19 +377,19 @@ impl CustomOp2 for ConvBwd {
 
 /// conv2d(x [B, Ci, H, W], w [Co, Ci, k, k]) with `stride` and `pad`, f32 or f64.
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: None })
+    conv2d_prepared(x, w, stride, pad, None)
 }
 
-/// [`conv2d`] whose weights' transform is kept in `prepared` from the first call: the
-/// caller passes the same w with it every time.
+/// [`conv2d`] whose weights' transform, with `prepared`, is kept there from the first call:
+/// the caller passes the same w with it every time.
 pub(crate) fn conv2d_prepared(
     x: &Tensor,
     w: &Tensor,
     stride: usize,
     pad: usize,
-    prepared: &Arc<Prepared>,
+    prepared: Option<&Arc<Prepared>>,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: Some(prepared.clone()) })
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv { stride, pad, prepared: prepared.cloned() })
 }
 
 /// The network's conv layers at 128 x 128 input (reference.md 3.1, 3.3):

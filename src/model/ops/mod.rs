@@ -8,6 +8,7 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Shape, WithDType};
+use std::sync::OnceLock;
 
 /// The float types the kernels run on.
 pub trait Real: WithDType + num_traits::Float + std::iter::Sum {}
@@ -157,6 +158,16 @@ impl<T> Out<T> {
     pub fn at(self, i: usize) -> *mut T {
         self.0.wrapping_add(i)
     }
+}
+
+/// The value in `cell`, made by `make` on first use outside the cell: two first calls may
+/// both make it (one is kept), but none waits inside an initialiser, where a pool worker
+/// could be handed a task that waits on the same cell (the makers run ops on the pool).
+pub(crate) fn kept<T>(cell: &OnceLock<T>, make: impl FnOnce() -> Result<T>) -> Result<&T> {
+    if cell.get().is_none() {
+        let _ = cell.set(make()?);
+    }
+    Ok(cell.get().expect("set just above"))
 }
 
 /// Runs `piece(r0, rows, par)` over the m rows of a product: once with gemm's own
