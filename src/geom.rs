@@ -48,9 +48,28 @@ pub fn axis_angle_pose(axis: Vector3<f64>, deg: f64, t: Vector3<f64>) -> Pose {
 }
 
 /// Relative transform mapping camera-`a` coordinates into camera-`b` coordinates,
-/// given both camera-to-world poses: `inv(P_b) * P_a` (reference spec 1.3).
+/// given both camera-to-world poses: `inv(P_b) * P_a` (reference spec 1.3), with a general
+/// inverse as the reference's: real pose files are not exactly rigid (7-Scenes: |RᵀR − I|
+/// about 1.5e-4), and a transposed rotation would multiply their scale errors instead of
+/// cancelling them.
 pub fn relative_pose(p_a: &Pose, p_b: &Pose) -> Pose {
-    rigid_inverse(p_b) * p_a
+    p_b.try_inverse().unwrap_or_else(|| rigid_inverse(p_b)) * p_a
+}
+
+/// The rotation nearest to `m` in the Frobenius norm (U Vᵀ of its SVD, a reflection undone).
+pub fn nearest_rotation(m: &Matrix3<f64>) -> Matrix3<f64> {
+    let svd = m.svd(true, true);
+    let (u, v_t) = (svd.u.expect("computed"), svd.v_t.expect("computed"));
+    let d = (u * v_t).determinant().signum();
+    u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t
+}
+
+/// The angle of rotation `r`, radians: atan2(sin, cos) from its skew part and trace, which
+/// stays accurate near 0 and near π where arccos of the trace loses half the digits.
+pub fn rotation_angle(r: &Matrix3<f64>) -> f64 {
+    let sin = 0.5 * Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]).norm();
+    let cos = 0.5 * (r.trace() - 1.0);
+    sin.atan2(cos)
 }
 
 /// Inverse of a rigid transform without a general matrix inverse.
@@ -102,6 +121,45 @@ mod tests {
         let x_b = relative_pose(&pa, &pb) * x_a;
         assert!((x_b - x_b_expected).norm() < 1e-12);
         assert!((rigid_inverse(&pa) * pa - Pose::identity()).norm() < 1e-12);
+    }
+
+    /// A pose whose rotation is scaled by 1 + `e` (as real pose files drift from rigid).
+    fn scaled(p: &Pose, e: f64) -> Pose {
+        let mut q = *p;
+        q.fixed_view_mut::<3, 3>(0, 0).scale_mut(1.0 + e);
+        q
+    }
+
+    #[test]
+    fn relative_pose_cancels_a_common_scale_error() {
+        let pa = pose(Vector3::new(0.2, 1.0, 0.1), 0.3, Vector3::new(1.0, 0.5, -0.2));
+        let pb = pose(Vector3::new(-0.4, 0.3, 1.0), -0.7, Vector3::new(-0.3, 2.0, 0.4));
+        let exact = relative_pose(&pa, &pb);
+        let rel = relative_pose(&scaled(&pa, 1.2e-4), &scaled(&pb, 1.2e-4));
+        // The general inverse cancels the scale in the rotation (a transposed rotation squares
+        // it, 2.4e-4); the translation keeps a relative 1/(1 + e), as the reference's.
+        let rot = |p: &Pose| p.fixed_view::<3, 3>(0, 0).into_owned();
+        assert!((rot(&rel) - rot(&exact)).abs().max() < 1e-12, "{}", (rot(&rel) - rot(&exact)).abs().max());
+        let t = |p: &Pose| p.fixed_view::<3, 1>(0, 3).into_owned();
+        assert!((t(&rel) * (1.0 + 1.2e-4) - t(&exact)).abs().max() < 1e-12);
+        let transposed = rigid_inverse(&scaled(&pb, 1.2e-4)) * scaled(&pa, 1.2e-4);
+        assert!((rot(&transposed) - rot(&exact)).abs().max() > 1e-4);
+    }
+
+    #[test]
+    fn nearest_rotation_and_angle() {
+        let r: Matrix3<f64> = pose(Vector3::new(1.0, -2.0, 0.5), 0.4, Vector3::zeros()).fixed_view::<3, 3>(0, 0).into();
+        assert!((nearest_rotation(&(r * 1.0002)) - r).abs().max() < 1e-12);
+        assert!((rotation_angle(&r) - 0.4).abs() < 1e-14);
+        // Near zero: arccos of the trace gives ~1e-8 rad of noise; atan2 keeps 1e-12 rad.
+        let tiny: Matrix3<f64> = pose(Vector3::z(), 1e-12, Vector3::zeros()).fixed_view::<3, 3>(0, 0).into();
+        assert!((rotation_angle(&tiny) - 1e-12).abs() < 1e-20);
+        let pi: Matrix3<f64> =
+            pose(Vector3::x(), std::f64::consts::PI, Vector3::zeros()).fixed_view::<3, 3>(0, 0).into();
+        assert!((rotation_angle(&pi) - std::f64::consts::PI).abs() < 1e-12);
+        // A reflection is undone, not kept.
+        let m = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)) * r;
+        assert!((nearest_rotation(&m).determinant() - 1.0).abs() < 1e-12);
     }
 
     #[test]

@@ -2,8 +2,10 @@
 //! function per subcommand.
 
 use clap::{Parser, Subcommand};
+use mbf_pipe::eval::metrics::RotationError;
 use mbf_pipe::eval::run::{EvalOptions, Method};
-use mbf_pipe::ingest::{DatasetChoice, IngestOptions};
+use mbf_pipe::geom::Intrinsics;
+use mbf_pipe::ingest::{tum::TumIntrinsics, DatasetChoice, IngestOptions};
 use mbf_pipe::model::BnMode;
 use mbf_pipe::pairs::{PairsOptions, ScanNetSplits, Split};
 use mbf_pipe::prep::{self, frame::IntrinsicsSource, run::PrepareOptions};
@@ -30,14 +32,33 @@ struct Cli {
 
 #[derive(clap::Args, Clone)]
 struct DataArgs {
-    /// Dataset root (3DMatch RGB-D, ScanNet export or raw .sens scenes).
+    /// Dataset root (3DMatch RGB-D, ScanNet export or raw .sens scenes, TUM RGB-D sequences).
     data_root: PathBuf,
     /// Work directory for tables, shards and manifests.
     #[arg(long, default_value = "work")]
     out: PathBuf,
+    #[command(flatten)]
+    ingest: IngestArgs,
+}
+
+#[derive(clap::Args, Clone)]
+struct IngestArgs {
     /// Which layout to accept.
     #[arg(long, value_enum, default_value_t = DatasetChoice::Auto)]
     dataset: DatasetChoice,
+    /// TUM sequences without a camera.txt: the registered depth's K (525, 319.5, 239.5) or the
+    /// calibration page's colour K of the freiburg camera the folder names.
+    #[arg(long, value_enum, default_value_t = TumIntrinsics::Registered)]
+    tum_intrinsics: TumIntrinsics,
+    /// `fx,fy,cx,cy` for every TUM sequence (overrides camera.txt and --tum-intrinsics).
+    #[arg(long, value_parser = parse_camera)]
+    camera: Option<Intrinsics>,
+}
+
+impl IngestArgs {
+    fn options(&self) -> IngestOptions {
+        IngestOptions { dataset: self.dataset, tum_intrinsics: self.tum_intrinsics, camera: self.camera }
+    }
 }
 
 #[derive(clap::Args, Clone)]
@@ -51,15 +72,23 @@ struct PairsArgs {
     /// Explicit pair list(s) in the SuperGlue ScanNet format, imported as extra manifests.
     #[arg(long)]
     pair_list: Vec<PathBuf>,
+    /// Valid frames between the two views of a pair (the reference's --view_spacing).
+    #[arg(long, default_value_t = mbf_pipe::pairs::VIEW_SPACING)]
+    spacing: usize,
+    /// Valid frames between consecutive valid/test pairs (default: the spacing, as the reference).
+    #[arg(long)]
+    stride: Option<usize>,
 }
 
 impl PairsArgs {
-    fn options(self, dataset: DatasetChoice) -> PairsOptions {
+    fn options(self, ingest: &IngestArgs) -> PairsOptions {
         PairsOptions {
-            ingest: IngestOptions { dataset },
+            ingest: ingest.options(),
             split_file: self.split_file,
             scannet_splits: self.scannet_splits,
             pair_lists: self.pair_list,
+            spacing: self.spacing,
+            stride: self.stride,
         }
     }
 }
@@ -101,8 +130,8 @@ enum Cmd {
         data_root: Option<PathBuf>,
         #[arg(long, default_value = "work")]
         out: PathBuf,
-        #[arg(long, value_enum, default_value_t = DatasetChoice::Auto)]
-        dataset: DatasetChoice,
+        #[command(flatten)]
+        ingest: IngestArgs,
         #[command(flatten)]
         pairs: PairsArgs,
         /// Splits to prepare, comma-separated.
@@ -167,6 +196,21 @@ enum Cmd {
         /// Continue from OUT/last.safetensors (same data order and random draws).
         #[arg(long)]
         resume: bool,
+        /// Start a new run from these weights (e.g. models/pointmbf-cpu.safetensors) with a
+        /// fresh optimiser.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Adam's learning rate (the reference: 1e-4).
+        #[arg(long)]
+        lr: Option<f64>,
+    },
+    /// Write a checkpoint's network weights alone (f32, with the network config; no optimiser
+    /// state): the form a model is shipped in.
+    ExportWeights {
+        /// A training checkpoint (RUN/best.safetensors or RUN/last.safetensors).
+        checkpoint: PathBuf,
+        /// Where to write the weights.
+        out: PathBuf,
     },
     /// Register the pairs of a split and write a per-pair metrics table (reads the shards).
     Eval {
@@ -190,6 +234,10 @@ enum Cmd {
         /// BatchNorm statistics: running (eval) or per-batch as the reference's test.py.
         #[arg(long, value_enum, default_value_t = BnMode::Eval)]
         bn_mode: BnMode,
+        /// Rotation error on rotations projected onto SO(3) (default), or the reference's
+        /// arccos of the trace on the matrices as given (`reference`).
+        #[arg(long, value_enum, default_value_t = RotationError::Projected)]
+        rotation_error: RotationError,
         #[arg(long, default_value_t = 77)]
         seed: u64,
         /// Only the first N pairs.
@@ -249,6 +297,17 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
     Ok((p(w)?, p(h)?))
 }
 
+fn parse_camera(s: &str) -> Result<Intrinsics, String> {
+    let v: Vec<f64> =
+        s.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x}: {e}"))).collect::<Result<_, _>>()?;
+    match v[..] {
+        [fx, fy, cx, cy] if v.iter().all(|x| x.is_finite()) && fx > 0.0 && fy > 0.0 => {
+            Ok(Intrinsics { fx, fy, cx, cy })
+        }
+        _ => Err("expected fx,fy,cx,cy: four finite numbers, positive focal lengths".into()),
+    }
+}
+
 fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 2/8")?;
     let p = |v: &str| v.parse::<usize>().map_err(|e| format!("{v}: {e}"));
@@ -282,17 +341,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("synth: {} scenes, {} frames -> {}", s.scenes.len(), s.frames_written, s.out.display());
         }
         Cmd::Ingest { data } => {
-            let s = mbf_pipe::ingest::run(&data.data_root, &data.out, &IngestOptions { dataset: data.dataset })?;
+            let s = mbf_pipe::ingest::run(&data.data_root, &data.out, &data.ingest.options())?;
             println!("{}", mbf_pipe::pipeline::describe_ingest(&s, &data.out));
         }
         Cmd::Pairs { data, pairs } => {
-            let s = mbf_pipe::pairs::run(&data.data_root, &data.out, &pairs.options(data.dataset))?;
+            let s = mbf_pipe::pairs::run(&data.data_root, &data.out, &pairs.options(&data.ingest))?;
             println!("{}", mbf_pipe::pipeline::describe_pairs(&s, &data.out));
         }
         Cmd::Prepare {
             data_root,
             out,
-            dataset,
+            ingest,
             pairs,
             splits,
             shard,
@@ -321,7 +380,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let root = data_root
                     .ok_or_else(|| anyhow::anyhow!("prepare needs DATA_ROOT (or --verify / --merge-index)"))?;
                 let opts = PrepareOptions {
-                    pairs: pairs.options(dataset),
+                    pairs: pairs.options(&ingest),
                     splits,
                     shard,
                     frames_per_file,
@@ -348,6 +407,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             checkpoint_every,
             val_pairs,
             resume,
+            init,
+            lr,
         } => {
             let mut cfg = match config {
                 Some(p) => mbf_pipe::train::load_config(&p)?,
@@ -361,14 +422,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.val_every = val_every.unwrap_or(cfg.val_every);
             cfg.checkpoint_every = checkpoint_every.or(cfg.checkpoint_every);
             cfg.val_pairs = val_pairs.or(cfg.val_pairs);
+            cfg.init = init.or(cfg.init);
+            cfg.adam.lr = lr.unwrap_or(cfg.adam.lr);
             let s = mbf_pipe::train::train(&work, &out, &cfg, resume)?;
             println!("{}", mbf_pipe::pipeline::describe_train(&s));
         }
-        Cmd::Eval { work, split, method, checkpoint, variant, k_v2g, bn_mode, seed, limit, out } => {
-            let opts = EvalOptions { split, method, seed, limit, checkpoint, variant, k_v2g, bn: bn_mode };
+        Cmd::Eval { work, split, method, checkpoint, variant, k_v2g, bn_mode, rotation_error, seed, limit, out } => {
+            let opts =
+                EvalOptions { split, method, seed, limit, checkpoint, variant, k_v2g, bn: bn_mode, rotation_error };
             let rows = mbf_pipe::eval::run::evaluate(&work, &opts)?;
             mbf_pipe::eval::run::write_rows(&out, &rows)?;
             println!("{}", mbf_pipe::pipeline::describe_eval(&rows, &out));
+        }
+        Cmd::ExportWeights { checkpoint, out } => {
+            let n = mbf_pipe::train::checkpoint::export_weights(&checkpoint, &out)?;
+            println!("export-weights: {n} tensors of {} -> {}", checkpoint.display(), out.display());
         }
         Cmd::CheckGolden { dir, tol } => {
             let (report, bad) = mbf_pipe::model::golden::check_dir(&dir, tol)?;

@@ -86,6 +86,11 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub train: crate::train::TrainConfig,
     pub run: Option<PathBuf>,
+    /// Folders linked into `data_root` before the stages run (real sequences beside the
+    /// synthetic scenes), so that one work dir holds several sources; each frame keeps its
+    /// own intrinsics and depth scale.
+    #[serde(default)]
+    pub links: Vec<PathBuf>,
 }
 
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -113,7 +118,7 @@ pub struct SynthSection {
     pub seed: u64,
 }
 
-#[derive(Clone, Debug, Default, serde::Deserialize)]
+#[derive(Clone, Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PairsSection {
     pub split_file: Option<PathBuf>,
@@ -121,6 +126,26 @@ pub struct PairsSection {
     pub scannet_splits: ScanNetSplits,
     #[serde(default)]
     pub pair_lists: Vec<PathBuf>,
+    #[serde(default = "default_spacing")]
+    pub spacing: usize,
+    #[serde(default)]
+    pub stride: Option<usize>,
+}
+
+impl Default for PairsSection {
+    fn default() -> Self {
+        PairsSection {
+            split_file: None,
+            scannet_splits: ScanNetSplits::default(),
+            pair_lists: Vec::new(),
+            spacing: default_spacing(),
+            stride: None,
+        }
+    }
+}
+
+fn default_spacing() -> usize {
+    crate::pairs::VIEW_SPACING
 }
 
 pub fn describe_train(s: &crate::train::TrainSummary) -> String {
@@ -146,18 +171,42 @@ pub fn load_config(path: &Path) -> Result<PipelineConfig> {
     cfg.run = cfg.run.as_deref().map(rel);
     cfg.pairs.split_file = cfg.pairs.split_file.as_deref().map(rel);
     cfg.pairs.pair_lists = cfg.pairs.pair_lists.iter().map(|p| rel(p)).collect();
+    cfg.train.init = cfg.train.init.as_deref().map(rel);
+    cfg.links = cfg.links.iter().map(|p| rel(p)).collect();
     Ok(cfg)
+}
+
+/// `data_root/<name>` -> each linked folder: made once, kept when it already points there;
+/// anything else of that name is an error naming it.
+fn link_sources(root: &Path, links: &[PathBuf]) -> Result<()> {
+    for src in links {
+        let target = src.canonicalize().map_err(|e| Error::io(src, e))?;
+        let name = target.file_name().ok_or_else(|| Error::format(src, "a linked folder needs a name"))?;
+        std::fs::create_dir_all(root).map_err(|e| Error::io(root, e))?;
+        let at = root.join(name);
+        match std::fs::read_link(&at) {
+            Ok(t) if t == target => continue,
+            _ if at.symlink_metadata().is_ok() => {
+                return Err(Error::format(&at, format!("exists, and is not a link to {}", target.display())))
+            }
+            _ => std::os::unix::fs::symlink(&target, &at).map_err(|e| Error::io(&at, e))?,
+        }
+    }
+    Ok(())
 }
 
 pub fn run_config(path: &Path) -> Result<()> {
     let cfg = load_config(path)?;
-    let ingest = IngestOptions { dataset: cfg.dataset };
+    let ingest = IngestOptions { dataset: cfg.dataset, ..IngestOptions::default() };
     let pairs = PairsOptions {
         ingest: ingest.clone(),
         split_file: cfg.pairs.split_file.clone(),
         scannet_splits: cfg.pairs.scannet_splits,
         pair_lists: cfg.pairs.pair_lists.clone(),
+        spacing: cfg.pairs.spacing,
+        stride: cfg.pairs.stride,
     };
+    link_sources(&cfg.data_root, &cfg.links)?;
     for stage in &cfg.stages {
         match stage.as_str() {
             "synth" => {

@@ -83,6 +83,36 @@ fn killed_and_resumed_run_ends_with_the_uninterrupted_weights() {
     };
     let rows = evaluate(&work, &opts).unwrap();
     assert!(!rows.is_empty() && rows.iter().all(|r| r.n_corr == Some(400) && r.train_set == "last"));
+    // Weights only, the form a model ships in: the same registrations, and a new run starts
+    // from exactly these weights.
+    let model = tmp.path().join("model.safetensors");
+    let ex = Command::new(env!("CARGO_BIN_EXE_mbf-pipe"))
+        .arg("export-weights")
+        .arg(a.join("last.safetensors"))
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(ex.status.success(), "{}", String::from_utf8_lossy(&ex.stderr));
+    let weights = tensors(&model);
+    assert!(weights.iter().all(|(n, _)| !n.starts_with("adam.")) && !weights.is_empty());
+    let network: Vec<_> =
+        tensors(&a.join("last.safetensors")).into_iter().filter(|(n, _)| !n.starts_with("adam.")).collect();
+    assert_eq!(weights, network);
+    let shipped = evaluate(&work, &EvalOptions { checkpoint: Some(model.clone()), ..opts.clone() }).unwrap();
+    let preds = |r: &[mbf_pipe::eval::run::EvalRow]| r.iter().map(|r| r.pred).collect::<Vec<_>>();
+    assert_eq!(preds(&shipped), preds(&rows));
+    let c = tmp.path().join("c");
+    let init = train_cmd(&work, &c, 0).arg("--init").arg(&model).output().unwrap();
+    assert!(init.status.success(), "{}", String::from_utf8_lossy(&init.stderr));
+    let start: Vec<_> =
+        tensors(&c.join("last.safetensors")).into_iter().filter(|(n, _)| !n.starts_with("adam.")).collect();
+    assert_eq!(start, weights, "a run from --init starts at the given weights");
+    let wrong = train_cmd(&work, &tmp.path().join("d"), 0)
+        .args(["--variant", "visual", "--init"])
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&wrong.stderr).contains("model.safetensors"), "another variant is refused");
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! Per-pair errors of the Table 1 protocol (reference spec 8).
 
-use crate::geom::{rigid_inverse, Pose};
+use crate::geom::{nearest_rotation, rigid_inverse, rotation_angle, Pose};
 use crate::prep::pyramid::filter_holes;
+use nalgebra::Matrix3;
 
 use super::cloud::{transform_points, NnIndex};
 
@@ -16,12 +17,28 @@ pub struct PairMetrics {
     pub chamfer_mm: f64,
 }
 
+/// How the rotation error is measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RotationError {
+    /// Both rotations projected onto SO(3), the angle by atan2: a ground truth from slightly
+    /// non-rigid poses scores 0 against itself.
+    #[default]
+    Projected,
+    /// The reference's arccos((tr(R_pred R_gtᵀ) − 1) / 2) on the matrices as they are, which
+    /// gives a 1e-4 scale error about 1.4° of error on its own.
+    Reference,
+}
+
 impl PairMetrics {
     /// `points0`, `points1`: each view's pixel points in its own camera frame, holes (0,0,0)
     /// included; `pred`, `gt`: view0->view1 transforms.
-    pub fn new(points0: &[[f32; 3]], points1: &[[f32; 3]], pred: &Pose, gt: &Pose) -> Self {
+    pub fn new(points0: &[[f32; 3]], points1: &[[f32; 3]], pred: &Pose, gt: &Pose, rot: RotationError) -> Self {
         PairMetrics {
-            rot_err_deg: rotation_error_deg(pred, gt),
+            rot_err_deg: match rot {
+                RotationError::Projected => rotation_error_deg(pred, gt),
+                RotationError::Reference => reference_rotation_error_deg(pred, gt),
+            },
             trans_err_cm: translation_error_cm(pred, gt),
             chamfer: chamfer(points0, points1, pred, gt),
             chamfer_mm: chamfer_mm(points0, points1, pred, gt),
@@ -29,9 +46,19 @@ impl PairMetrics {
     }
 }
 
-/// Geodesic angle between the two rotations, degrees (pytorch3d `so3_relative_angle`).
+fn rotation_of(p: &Pose) -> Matrix3<f64> {
+    p.fixed_view::<3, 3>(0, 0).into_owned()
+}
+
+/// Geodesic angle between the nearest rotations of the two, degrees.
 pub fn rotation_error_deg(pred: &Pose, gt: &Pose) -> f64 {
-    let r = pred.fixed_view::<3, 3>(0, 0) * gt.fixed_view::<3, 3>(0, 0).transpose();
+    let r = nearest_rotation(&rotation_of(pred)) * nearest_rotation(&rotation_of(gt)).transpose();
+    rotation_angle(&r).to_degrees()
+}
+
+/// The reference's angle (pytorch3d `so3_relative_angle`) on the matrices as given, degrees.
+pub fn reference_rotation_error_deg(pred: &Pose, gt: &Pose) -> f64 {
+    let r = rotation_of(pred) * rotation_of(gt).transpose();
     ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
@@ -104,6 +131,34 @@ mod tests {
         assert_eq!(translation_error_cm(&a, &a), 0.0);
     }
 
+    /// A pose whose rotation is scaled by 1 + `e`.
+    fn scaled(p: &Pose, e: f64) -> Pose {
+        let mut q = *p;
+        q.fixed_view_mut::<3, 3>(0, 0).scale_mut(1.0 + e);
+        q
+    }
+
+    #[test]
+    fn slightly_non_rigid_poses_give_the_ground_truth_no_error() {
+        // Camera-to-world poses whose rotations are scaled by 1 - 1e-4, as 7-Scenes' are.
+        let ra = pose(Vector3::new(0.3, 1.0, -0.2), 25.0, Vector3::new(0.5, 0.1, 1.2));
+        let rb = pose(Vector3::new(-0.1, 0.8, 0.4), 10.0, Vector3::new(0.2, 0.3, 1.0));
+        let (pa, pb) = (scaled(&ra, -1e-4), scaled(&rb, -1e-4));
+        let gt = crate::geom::relative_pose(&pa, &pb);
+        let motion = rotation_angle(&rotation_of(&crate::geom::relative_pose(&ra, &rb))).to_degrees();
+        assert!(motion > 10.0);
+        assert!(rotation_error_deg(&gt, &gt) < 1e-9);
+        assert!((rotation_error_deg(&Pose::identity(), &gt) - motion).abs() < 1e-9);
+        assert!(
+            (translation_error_cm(&Pose::identity(), &gt) - 100.0 * gt.fixed_view::<3, 1>(0, 3).norm()).abs() < 1e-12
+        );
+        // The reference's formula on a rotation 1e-4 short of rigid: about 1 degree from
+        // nothing (arccos(1 - 1.5e-4)), the floor every method's error carried.
+        let floor = reference_rotation_error_deg(&scaled(&gt, -1e-4), &gt);
+        assert!((floor - (1.0f64 - 1.5e-4).acos().to_degrees()).abs() < 1e-3, "{floor}");
+        assert!(rotation_error_deg(&scaled(&gt, -1e-4), &gt) < 1e-9);
+    }
+
     #[test]
     fn chamfer_is_zero_for_a_perfect_prediction() {
         let mut rng = crate::rng::Rng::new(1);
@@ -120,7 +175,7 @@ mod tests {
         };
         let (p0, p1) = (pts(), pts());
         let gt = pose(Vector3::new(0.1, 1.0, 0.2), 12.0, Vector3::new(0.1, -0.2, 0.05));
-        let m = PairMetrics::new(&p0, &p1, &gt, &gt);
+        let m = PairMetrics::new(&p0, &p1, &gt, &gt, RotationError::Projected);
         assert_eq!((m.rot_err_deg, m.trans_err_cm, m.chamfer, m.chamfer_mm), (0.0, 0.0, 0.0, 0.0));
     }
 

@@ -2,7 +2,7 @@
 //! row per pair. Reads the prepared shards (the pixel point maps), never the raw data.
 
 use super::baselines::Baseline;
-use super::metrics::PairMetrics;
+use super::metrics::{PairMetrics, RotationError};
 use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
 use crate::io::parquet::{read_table, write_table, TableBuilder};
@@ -73,6 +73,9 @@ pub struct EvalOptions {
     pub k_v2g: Option<usize>,
     #[serde(default = "default_bn")]
     pub bn: BnMode,
+    /// Projected onto SO(3) (default) or the reference's arccos on the matrices as given.
+    #[serde(default)]
+    pub rotation_error: RotationError,
 }
 
 fn default_bn() -> BnMode {
@@ -90,6 +93,7 @@ impl Default for EvalOptions {
             variant: None,
             k_v2g: None,
             bn: BnMode::Eval,
+            rotation_error: RotationError::Projected,
         }
     }
 }
@@ -211,7 +215,7 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
             pair: p.clone(),
             method: opts.method.name().into(),
             train_set: registrar.train_set().into(),
-            metrics: PairMetrics::new(&f0.img_pts[0], &f1.img_pts[0], &pred, &p.gt),
+            metrics: PairMetrics::new(&f0.img_pts[0], &f1.img_pts[0], &pred, &p.gt, opts.rotation_error),
             pred,
             n_corr,
             features_ms,

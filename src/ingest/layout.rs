@@ -3,15 +3,18 @@
 //! the ScanNet SensReader export (`<scene>/{color,depth,pose,intrinsic}/`, also below
 //! `<split>/scans/`) and raw ScanNet `<scene>/<scene>.sens`.
 
+use super::tum::{self, TumIntrinsics};
 use super::{Dataset, DatasetChoice, IngestOptions, Reject};
 use crate::error::{Error, Result};
 use crate::geom::Intrinsics;
+use crate::geom::Pose;
 use crate::io::text::{parse_intrinsics, read_text};
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Debug)]
 pub enum SceneLayout {
     ThreeDMatch { intrinsics: PathBuf, sequences: Vec<PathBuf> },
+    Tum { intrinsics: TumIntrinsics, user_k: Option<Intrinsics> },
     ScanNetExport,
     Sens { file: PathBuf },
 }
@@ -34,11 +37,18 @@ pub struct Candidate {
     pub color: PathBuf,
     pub depth: PathBuf,
     pub pose: PathBuf,
+    /// A pose computed at discovery (TUM's interpolated ground truth); else `pose` is parsed.
+    pub known_pose: Option<Pose>,
+    /// Raw depth units per metre.
+    pub depth_scale: f32,
     pub color_k: Intrinsics,
     pub depth_k: Intrinsics,
 }
 
 const MAX_DEPTH: usize = 4;
+
+/// 3DMatch and ScanNet store depth PNGs in millimetres.
+pub const MM_PER_M: f32 = 1000.0;
 
 fn sorted_entries(dir: &Path) -> Result<Vec<std::fs::DirEntry>> {
     let mut v = std::fs::read_dir(dir)
@@ -53,9 +63,11 @@ fn name_of(p: &Path) -> String {
     p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
-fn classify(dir: &Path, choice: DatasetChoice) -> Result<Option<SceneSource>> {
+fn classify(dir: &Path, opts: &IngestOptions) -> Result<Option<SceneSource>> {
     let scene = name_of(dir);
+    let choice = opts.dataset;
     let want_3dm = matches!(choice, DatasetChoice::Auto | DatasetChoice::ThreeDMatch);
+    let want_tum = matches!(choice, DatasetChoice::Auto | DatasetChoice::Tum);
     let want_sn = matches!(choice, DatasetChoice::Auto | DatasetChoice::ScanNet);
     let k = dir.join("camera-intrinsics.txt");
     if want_3dm && k.is_file() {
@@ -66,6 +78,10 @@ fn classify(dir: &Path, choice: DatasetChoice) -> Result<Option<SceneSource>> {
             .collect();
         let layout = SceneLayout::ThreeDMatch { intrinsics: k, sequences };
         return Ok(Some(SceneSource { dataset: Dataset::ThreeDMatch, scene, dir: dir.to_owned(), layout }));
+    }
+    if want_tum && tum::is_sequence(dir) {
+        let layout = SceneLayout::Tum { intrinsics: opts.tum_intrinsics, user_k: opts.camera };
+        return Ok(Some(SceneSource { dataset: Dataset::Tum, scene, dir: dir.to_owned(), layout }));
     }
     if !want_sn {
         return Ok(None);
@@ -94,11 +110,11 @@ fn classify(dir: &Path, choice: DatasetChoice) -> Result<Option<SceneSource>> {
 }
 
 /// Every scene under `root` (the root itself may be one scene), in sorted path order.
-pub fn discover(root: &Path, choice: DatasetChoice) -> Result<Vec<SceneSource>> {
+pub fn discover(root: &Path, opts: &IngestOptions) -> Result<Vec<SceneSource>> {
     let mut out = Vec::new();
     let mut stack = vec![(root.to_owned(), 0usize)];
     while let Some((dir, depth)) = stack.pop() {
-        if let Some(s) = classify(&dir, choice)? {
+        if let Some(s) = classify(&dir, opts)? {
             out.push(s);
             continue;
         }
@@ -113,7 +129,7 @@ pub fn discover(root: &Path, choice: DatasetChoice) -> Result<Vec<SceneSource>> 
         }
     }
     if out.is_empty() {
-        return Err(Error::format(root, "no ScanNet (export or .sens) or 3DMatch RGB-D scenes found"));
+        return Err(Error::format(root, "no ScanNet (export or .sens), 3DMatch RGB-D or TUM RGB-D scenes found"));
     }
     out.sort_by(|a, b| a.dir.cmp(&b.dir));
     Ok(out)
@@ -157,6 +173,9 @@ pub fn candidates(s: &SceneSource) -> (Vec<Candidate>, Vec<Reject>) {
     let mut rejects = Vec::new();
     let result = match &s.layout {
         SceneLayout::ThreeDMatch { intrinsics, sequences } => three_dmatch(s, intrinsics, sequences, &mut rejects),
+        SceneLayout::Tum { intrinsics, user_k } => {
+            tum::candidates(&s.scene, &s.dir, *intrinsics, *user_k, &mut rejects)
+        }
         SceneLayout::ScanNetExport => scannet_export(s, &mut rejects),
         SceneLayout::Sens { .. } => Ok(Vec::new()),
     };
@@ -204,6 +223,8 @@ fn three_dmatch(s: &SceneSource, k_path: &Path, seqs: &[PathBuf], rejects: &mut 
                     color,
                     depth,
                     pose,
+                    known_pose: None,
+                    depth_scale: MM_PER_M,
                     color_k: k,
                     depth_k: k,
                 }),
@@ -248,6 +269,8 @@ fn scannet_export(s: &SceneSource, rejects: &mut Vec<Reject>) -> Result<Vec<Cand
             color,
             depth,
             pose,
+            known_pose: None,
+            depth_scale: MM_PER_M,
             color_k,
             depth_k,
         });

@@ -15,9 +15,6 @@ pub struct LoadedFrame {
     pub depth: DepthMap,
 }
 
-/// Both datasets store depth PNGs in millimetres.
-const MM_PER_M: f32 = 1000.0;
-
 /// How many `.sens` frames are held undecoded at once (bounds memory while decoding in parallel).
 const SENS_CHUNK: usize = 32;
 
@@ -62,9 +59,12 @@ pub fn load_frame(rec: &FrameRecord) -> Result<LoadedFrame> {
 }
 
 fn validate_files(c: &Candidate) -> Result<FrameRecord> {
-    let pose = parse_pose(&c.pose, &read_text(&c.pose)?)?;
+    let pose = match c.known_pose {
+        Some(p) => p,
+        None => parse_pose(&c.pose, &read_text(&c.pose)?)?,
+    };
     let rgb = decode_color(&c.color)?;
-    let depth = decode_depth_png(&c.depth, MM_PER_M)?;
+    let depth = decode_depth_png(&c.depth, c.depth_scale)?;
     Ok(FrameRecord {
         dataset: c.dataset,
         scene: c.scene.clone(),
@@ -75,13 +75,17 @@ fn validate_files(c: &Candidate) -> Result<FrameRecord> {
         depth_k: c.depth_k,
         color_size: rgb.dimensions(),
         depth_size: (depth.width as u32, depth.height as u32),
-        depth_scale: MM_PER_M,
+        depth_scale: c.depth_scale,
         pose,
     })
 }
 
 /// Streams one `.sens` file: raw records are read in order, decoded in parallel chunks.
-fn validate_sens(s: &SceneSource, file: &Path, progress: &indicatif::ProgressBar) -> (Vec<FrameRecord>, Vec<Reject>) {
+fn validate_sens(
+    s: &SceneSource,
+    file: &Path,
+    progress: &crate::progress::Progress,
+) -> (Vec<FrameRecord>, Vec<Reject>) {
     let mut frames = Vec::new();
     let mut rejects = Vec::new();
     let mut reader = match SensReader::open(file) {
@@ -177,7 +181,7 @@ fn reject_odd_sizes(frames: Vec<FrameRecord>, rejects: &mut Vec<Reject>) -> Vec<
 /// Validates every frame of `scenes` (the folders of one scene name: file layouts first,
 /// then `.sens` files, each in path order); never stops at a bad one. The frames come
 /// sorted by (sequence, frame id).
-pub fn validate(scenes: &[&SceneSource], progress: &indicatif::ProgressBar) -> (Vec<FrameRecord>, Vec<Reject>) {
+pub fn validate(scenes: &[&SceneSource], progress: &crate::progress::Progress) -> (Vec<FrameRecord>, Vec<Reject>) {
     let mut rejects = Vec::new();
     let mut cands = Vec::new();
     for s in scenes {

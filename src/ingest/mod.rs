@@ -1,11 +1,12 @@
-//! Ingest: find the frames of a ScanNet (SensReader export or raw `.sens`) or 3DMatch
-//! RGB-D download, decode and validate each one, and record the valid ones with their
+//! Ingest: find the frames of a ScanNet (SensReader export or raw `.sens`), 3DMatch
+//! RGB-D or TUM RGB-D download, decode and validate each one, and record the valid ones with their
 //! intrinsics and camera-to-world poses. Bad frames become reject rows; the run goes on.
 
 pub mod layout;
 pub mod load;
 pub mod sens;
 pub mod table;
+pub mod tum;
 
 use crate::error::{Error, Result};
 use crate::geom::{Intrinsics, Pose};
@@ -17,6 +18,8 @@ pub enum Dataset {
     ThreeDMatch,
     #[serde(rename = "scannet")]
     ScanNet,
+    #[serde(rename = "tum")]
+    Tum,
 }
 
 impl Dataset {
@@ -24,12 +27,14 @@ impl Dataset {
         match self {
             Dataset::ThreeDMatch => "3dmatch",
             Dataset::ScanNet => "scannet",
+            Dataset::Tum => "tum",
         }
     }
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "3dmatch" => Some(Dataset::ThreeDMatch),
             "scannet" => Some(Dataset::ScanNet),
+            "tum" => Some(Dataset::Tum),
             _ => None,
         }
     }
@@ -46,6 +51,8 @@ pub enum DatasetChoice {
     ThreeDMatch,
     #[value(name = "scannet")]
     ScanNet,
+    #[value(name = "tum")]
+    Tum,
 }
 
 /// Where one frame's bytes live.
@@ -69,7 +76,7 @@ pub enum FrameSource {
 pub struct FrameRecord {
     pub dataset: Dataset,
     pub scene: String,
-    /// The sequence key: `<scene>_<seq-XX>` for 3DMatch, the scene id for ScanNet.
+    /// The sequence key: `<scene>_<seq-XX>` for 3DMatch, the scene id for ScanNet and TUM.
     pub sequence: String,
     pub frame_id: i64,
     pub source: FrameSource,
@@ -104,6 +111,12 @@ impl Reject {
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct IngestOptions {
     pub dataset: DatasetChoice,
+    /// TUM sequences without a `camera.txt`: the registered-depth K or the camera's calibration.
+    #[serde(default)]
+    pub tum_intrinsics: tum::TumIntrinsics,
+    /// Intrinsics for every TUM sequence, overriding `camera.txt` and `tum_intrinsics`.
+    #[serde(default)]
+    pub camera: Option<Intrinsics>,
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -127,7 +140,7 @@ pub fn run(root: &Path, work: &Path, opts: &IngestOptions) -> Result<IngestSumma
     if !root.is_dir() {
         return Err(Error::io(root, std::io::Error::new(std::io::ErrorKind::NotFound, "data root is not a directory")));
     }
-    let scenes = layout::discover(root, opts.dataset)?;
+    let scenes = layout::discover(root, opts)?;
     let fingerprint = layout::fingerprint(&scenes, opts)?;
     let summary_path = work.join(SUMMARY_FILE);
     if let Ok(prev) = crate::io::read_json::<IngestSummary>(&summary_path) {

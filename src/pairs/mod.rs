@@ -1,5 +1,5 @@
-//! View-pair manifests: pairs 20 valid frames apart, per split, exactly as the
-//! reference's `dict_to_instances` (reference spec 1.4), plus explicit pair lists.
+//! View-pair manifests: pairs 20 (or `spacing`) valid frames apart, per split, exactly as
+//! the reference's `dict_to_instances` (reference spec 1.4), plus explicit pair lists.
 
 pub mod splits;
 pub mod superglue;
@@ -12,7 +12,7 @@ pub use splits::{ScanNetSplits, Split, SplitMap};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// The reference's `--view_spacing`.
+/// The reference's default `--view_spacing`.
 pub const VIEW_SPACING: usize = 20;
 /// ScanNet validation keeps every 10th pair (reference `instances[::10]`).
 pub const SCANNET_VALID_KEEP_EVERY: usize = 10;
@@ -33,17 +33,45 @@ pub struct PairRecord {
     pub gt: Pose,
 }
 
+/// How far apart a pair's views are, and how far apart valid/test pairs start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Spacing {
+    /// Valid frames between view 1 and view 0 (the reference's `--view_spacing`).
+    pub view: usize,
+    /// Valid frames between consecutive valid/test pairs' first frames; the reference's is
+    /// the view spacing (its `F[::s]`). Train pairs always step by one frame.
+    pub stride: usize,
+}
+
+impl Spacing {
+    pub fn new(view: usize, stride: Option<usize>) -> Result<Self> {
+        let stride = stride.unwrap_or(view);
+        if view == 0 || stride == 0 {
+            return Err(Error::Invalid(format!("view spacing ({view}) and stride ({stride}) must be positive")));
+        }
+        Ok(Spacing { view, stride })
+    }
+}
+
+impl Default for Spacing {
+    fn default() -> Self {
+        Spacing { view: VIEW_SPACING, stride: VIEW_SPACING }
+    }
+}
+
 /// Positions (into one sequence's sorted valid-frame list) of (view 0, view 1) pairs.
-pub fn pair_positions(n: usize, split: Split) -> Vec<(usize, usize)> {
-    let s = VIEW_SPACING;
+pub fn pair_positions(n: usize, split: Split, sp: Spacing) -> Vec<(usize, usize)> {
+    let s = sp.view;
     match split {
         // Candidates i = 0 .. n - 2s (exclusive), pair (i + s, i): the reference's loop
         // bound drops the last s possible pairs.
         Split::Train => (0..n.saturating_sub(2 * s)).map(|i| (i + s, i)).collect(),
-        // Strided: G = F[::s]; j = 0 .. |G| - 2 (exclusive): the last pair is dropped.
+        // The reference (stride = s): G = F[::s]; j = 0 .. |G| - 2 (exclusive), pair
+        // (G[j + 1], G[j]), so the last pair is dropped. j < ceil(n / s) - 2 is the same as
+        // j s + 2 s <= n - 1, the bound kept for any stride.
         Split::Valid | Split::Test => {
-            let m = n.div_ceil(s);
-            (0..m.saturating_sub(2)).map(|j| ((j + 1) * s, j * s)).collect()
+            let st = sp.stride;
+            (0..).map(|j| j * st).take_while(|&i| i + 2 * s <= n.saturating_sub(1)).map(|i| (i + s, i)).collect()
         }
     }
 }
@@ -52,13 +80,14 @@ pub fn pair_positions(n: usize, split: Split) -> Vec<(usize, usize)> {
 /// thinning of ScanNet's valid pairs, run across the whole split.
 pub struct PairBuilder {
     split: Split,
+    spacing: Spacing,
     next_id: u64,
     scannet_seen: usize,
 }
 
 impl PairBuilder {
-    pub fn new(split: Split) -> Self {
-        PairBuilder { split, next_id: 0, scannet_seen: 0 }
+    pub fn new(split: Split, spacing: Spacing) -> Self {
+        PairBuilder { split, spacing, next_id: 0, scannet_seen: 0 }
     }
 
     /// Pairs built so far.
@@ -70,7 +99,7 @@ impl PairBuilder {
     /// rows in `frames.parquet`.
     pub fn sequence(&mut self, frames: &[FrameRecord], rows: &[usize]) -> Vec<PairRecord> {
         let mut out = Vec::new();
-        for (a, b) in pair_positions(frames.len(), self.split) {
+        for (a, b) in pair_positions(frames.len(), self.split, self.spacing) {
             let (f0, f1) = (&frames[a], &frames[b]);
             if self.split == Split::Valid && f0.dataset == Dataset::ScanNet {
                 // Only ScanNet's valid pairs are thinned; a mixed root keeps every 3DMatch pair.
@@ -96,14 +125,31 @@ impl PairBuilder {
     }
 }
 
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct PairsOptions {
     pub ingest: ingest::IngestOptions,
-    /// A user `TAG, scene` file; overrides `<root>/splits.txt` and the defaults.
+    /// A user `TAG, scene[, first-last]` file; overrides `<root>/splits.txt` and the defaults.
     pub split_file: Option<PathBuf>,
     pub scannet_splits: ScanNetSplits,
     /// Explicit pair lists (SuperGlue format) to import as extra manifests.
     pub pair_lists: Vec<PathBuf>,
+    /// Valid frames between a pair's views (the reference's `--view_spacing`, 20).
+    pub spacing: usize,
+    /// Valid frames between consecutive valid/test pairs (None: the spacing, as the reference).
+    pub stride: Option<usize>,
+}
+
+impl Default for PairsOptions {
+    fn default() -> Self {
+        PairsOptions {
+            ingest: Default::default(),
+            split_file: None,
+            scannet_splits: Default::default(),
+            pair_lists: Vec::new(),
+            spacing: VIEW_SPACING,
+            stride: None,
+        }
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -134,6 +180,10 @@ enum SplitRule {
     Defaults { three_dmatch: SplitMap, scannet: SplitMap },
 }
 
+/// TUM RGB-D has no registration split: its sequences are test data unless a split file says
+/// otherwise.
+const TUM_DEFAULT_SPLIT: Split = Split::Test;
+
 impl SplitRule {
     fn resolve(root: &Path, opts: &PairsOptions) -> Result<Self> {
         let splits = root.join("splits.txt");
@@ -151,12 +201,13 @@ impl SplitRule {
     /// the split of a ScanNet frame only).
     fn split_of(&self, f: &FrameRecord) -> (Option<Split>, bool) {
         match self {
-            SplitRule::Tagged(m) => (m.get(&f.scene), false),
+            SplitRule::Tagged(m) => (m.get_frame(&f.scene, f.frame_id), false),
             SplitRule::Defaults { three_dmatch, scannet } => {
                 let folder = splits::folder_split(&frame_dir(f));
                 let split = match f.dataset {
                     Dataset::ThreeDMatch => three_dmatch.get(&f.scene),
                     Dataset::ScanNet => folder.or_else(|| scannet.get(&f.scene)),
+                    Dataset::Tum => Some(TUM_DEFAULT_SPLIT),
                 };
                 (split, folder.is_some())
             }
@@ -167,7 +218,7 @@ impl SplitRule {
         match self {
             SplitRule::Tagged(m) => m.source.clone(),
             SplitRule::Defaults { three_dmatch, scannet } => format!(
-                "{}; {}{}",
+                "{}; {}; TUM sequences: test{}",
                 three_dmatch.source,
                 scannet.source,
                 if from_folder { "; ScanNet <split>/scans folders" } else { "" }
@@ -216,6 +267,7 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
         .filter(|r| r.stage == "ingest")
         .collect();
     let rule = SplitRule::resolve(root, opts)?;
+    let spacing = Spacing::new(opts.spacing, opts.stride)?;
     let mut lists = Vec::new();
     for list in &opts.pair_lists {
         let name = list.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "pairs".into());
@@ -231,7 +283,7 @@ pub fn build_manifests(root: &Path, work: &Path, opts: &PairsOptions, inputs: St
     let mut outputs = Vec::new();
     for split in Split::ALL {
         let w = table::manifest_writer(&manifest_path(work, split.as_str()))?;
-        outputs.push((PairBuilder::new(split), w));
+        outputs.push((PairBuilder::new(split, spacing), w));
     }
     let mut unassigned = BTreeMap::<String, PathBuf>::new();
     let mut from_folder = false;
@@ -342,18 +394,47 @@ mod tests {
 
     #[test]
     fn counts_follow_the_reference_loop_bounds() {
+        let d = Spacing::default();
         // 100 frames: train max(0, N-40) = 60; strided: ceil(100/20)=5 entries -> 3 pairs.
-        assert_eq!(pair_positions(100, Split::Train).len(), 60);
-        assert_eq!(pair_positions(100, Split::Test), vec![(20, 0), (40, 20), (60, 40)]);
-        assert_eq!(pair_positions(100, Split::Train)[0], (20, 0));
-        assert_eq!(*pair_positions(100, Split::Train).last().unwrap(), (79, 59));
+        assert_eq!(pair_positions(100, Split::Train, d).len(), 60);
+        assert_eq!(pair_positions(100, Split::Test, d), vec![(20, 0), (40, 20), (60, 40)]);
+        assert_eq!(pair_positions(100, Split::Train, d)[0], (20, 0));
+        assert_eq!(*pair_positions(100, Split::Train, d).last().unwrap(), (79, 59));
         // 101 frames: 6 strided entries (0,20,...,100) -> 4 pairs.
-        assert_eq!(pair_positions(101, Split::Valid).len(), 4);
+        assert_eq!(pair_positions(101, Split::Valid, d).len(), 4);
         for n in [0, 1, 20, 40] {
-            assert!(pair_positions(n, Split::Train).is_empty(), "{n}");
+            assert!(pair_positions(n, Split::Train, d).is_empty(), "{n}");
         }
-        assert!(pair_positions(40, Split::Test).is_empty());
-        assert_eq!(pair_positions(41, Split::Test), vec![(20, 0)]);
+        assert!(pair_positions(40, Split::Test, d).is_empty());
+        assert_eq!(pair_positions(41, Split::Test, d), vec![(20, 0)]);
+    }
+
+    /// The reference's strided list, built literally: G = F[::s], pairs (G[j+1], G[j]) for
+    /// j < |G| - 2.
+    fn reference_strided(n: usize, s: usize) -> Vec<(usize, usize)> {
+        let g: Vec<usize> = (0..n).step_by(s).collect();
+        (0..g.len().saturating_sub(2)).map(|j| (g[j + 1], g[j])).collect()
+    }
+
+    #[test]
+    fn any_spacing_and_stride() {
+        for s in [1, 3, 20, 60] {
+            for n in [0, 1, 2, s, 2 * s, 2 * s + 1, 3 * s - 1, 3 * s, 723] {
+                let sp = Spacing::new(s, None).unwrap();
+                assert_eq!(pair_positions(n, Split::Test, sp), reference_strided(n, s), "n {n} s {s}");
+                assert_eq!(pair_positions(n, Split::Train, sp).len(), n.saturating_sub(2 * s), "n {n} s {s}");
+            }
+        }
+        // 723 frames 60 apart: train 723 - 120 = 603 pairs; test G = 0, 60, .., 720 (13
+        // frames), 11 pairs, the last (660, 600).
+        let sp = Spacing::new(60, None).unwrap();
+        let test = pair_positions(723, Split::Test, sp);
+        assert_eq!((test.len(), test[0], *test.last().unwrap()), (11, (60, 0), (660, 600)));
+        // A stride of 5 at spacing 20 over 100 frames: starts 0, 5, .., 55 (55 + 40 <= 99).
+        let sp = Spacing::new(20, Some(5)).unwrap();
+        let p = pair_positions(100, Split::Valid, sp);
+        assert_eq!((p.len(), p[1], *p.last().unwrap()), (12, (25, 5), (75, 55)));
+        assert!(Spacing::new(0, None).is_err() && Spacing::new(20, Some(0)).is_err());
     }
 
     /// A frame record with placeholder sources and an identity pose.
@@ -384,7 +465,7 @@ mod tests {
         // ScanNet "b": 19 pairs -> every 10th: 2 kept (its 1st and 11th).
         let mut f = frames(Dataset::ThreeDMatch, "a", 401);
         f.extend(frames(Dataset::ScanNet, "b", 401));
-        let mut b = PairBuilder::new(Split::Valid);
+        let mut b = PairBuilder::new(Split::Valid, Spacing::default());
         let mut p = b.sequence(&f[..401], &(0..401).collect::<Vec<_>>());
         p.extend(b.sequence(&f[401..], &(401..802).collect::<Vec<_>>()));
         let count = |d| p.iter().filter(|x| x.dataset == d).count();

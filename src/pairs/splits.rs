@@ -1,4 +1,4 @@
-//! Scene split lists: `TAG, scene` files (3DMatch's, synth's `splits.txt`, or a user's),
+//! Scene split lists: `TAG, scene[, first-last]` files (3DMatch's, synth's `splits.txt`, or a user's),
 //! ScanNet's one-scan-per-line benchmark lists, and ScanNet's `<split>/scans/` folders.
 
 use crate::error::{Error, Result};
@@ -44,10 +44,13 @@ pub enum ScanNetSplits {
     V2,
 }
 
-/// scene -> split, and where the assignment came from.
+/// scene -> split (and frame ranges of a scene -> split), and where the assignment came from.
 #[derive(Clone, Debug, Default)]
 pub struct SplitMap {
     pub scenes: BTreeMap<String, Split>,
+    /// `TAG, scene, first-last` lines: inclusive frame-id ranges, which split one sequence by
+    /// time (a scene's ranges take precedence over a whole-scene line).
+    pub ranges: BTreeMap<String, Vec<(i64, i64, Split)>>,
     pub source: String,
 }
 
@@ -55,30 +58,56 @@ impl SplitMap {
     pub fn get(&self, scene: &str) -> Option<Split> {
         self.scenes.get(scene).copied()
     }
+
+    /// The split of one frame: the range holding it, else its scene's line. A frame of a
+    /// scene with ranges but outside them is in no split.
+    pub fn get_frame(&self, scene: &str, frame_id: i64) -> Option<Split> {
+        match self.ranges.get(scene) {
+            Some(r) => r.iter().find(|(a, b, _)| (*a..=*b).contains(&frame_id)).map(|x| x.2),
+            None => self.get(scene),
+        }
+    }
 }
 
-/// Parses `TAG, scene` lines; blank lines and `#` comments are skipped.
+/// Parses `TAG, scene` and `TAG, scene, first-last` lines; blank lines and `#` comments are
+/// skipped.
 pub fn parse_tagged(path: &Path, text: &str) -> Result<SplitMap> {
-    let mut scenes = BTreeMap::new();
+    let mut m = SplitMap { source: path.display().to_string(), ..SplitMap::default() };
     for (n, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let parsed = line.split_once(',').and_then(|(tag, scene)| Some((Split::from_tag(tag.trim())?, scene.trim())));
-        match parsed {
-            Some((split, scene)) if !scene.is_empty() => {
-                scenes.insert(scene.to_owned(), split);
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let range = |r: &str| {
+            let (a, b) = r.split_once('-')?;
+            let (a, b) = (a.trim().parse::<i64>().ok()?, b.trim().parse::<i64>().ok()?);
+            (a <= b).then_some((a, b))
+        };
+        match (fields.first().and_then(|t| Split::from_tag(t)), &fields[1..]) {
+            (Some(split), [scene]) if !scene.is_empty() => {
+                m.scenes.insert((*scene).to_owned(), split);
+            }
+            (Some(split), [scene, r]) if !scene.is_empty() && range(r).is_some() => {
+                let (a, b) = range(r).expect("checked");
+                let list = m.ranges.entry((*scene).to_owned()).or_default();
+                if let Some(o) = list.iter().find(|(c, d, _)| a <= *d && *c <= b) {
+                    return Err(Error::format(
+                        path,
+                        format!("line {}: frames {a}-{b} of `{scene}` overlap {}-{}", n + 1, o.0, o.1),
+                    ));
+                }
+                list.push((a, b, split));
             }
             _ => {
                 return Err(Error::format(
                     path,
-                    format!("line {}: expected `TRAIN|VALID|TEST, scene`, found `{line}`", n + 1),
+                    format!("line {}: expected `TRAIN|VALID|TEST, scene[, first-last]`, found `{line}`", n + 1),
                 ))
             }
         }
     }
-    Ok(SplitMap { scenes, source: path.display().to_string() })
+    Ok(m)
 }
 
 pub fn read_tagged(path: &Path) -> Result<SplitMap> {
@@ -111,7 +140,7 @@ pub fn scannet_default(which: ScanNetSplits) -> SplitMap {
             scenes.insert(s.to_owned(), split);
         }
     }
-    SplitMap { scenes, source: format!("embedded ScanNet {which:?} benchmark lists") }
+    SplitMap { scenes, ranges: BTreeMap::new(), source: format!("embedded ScanNet {which:?} benchmark lists") }
 }
 
 /// The split named by a `<split>/scans/<scene>` folder (the reference's ScanNet tree).
@@ -148,6 +177,18 @@ mod tests {
         );
         let e = parse_tagged(p, "TRAIN, a\nBOGUS, b\n").unwrap_err().to_string();
         assert!(e.contains("s.txt") && e.contains("line 2"), "{e}");
+        // Frame ranges split one sequence by time; frames outside them are in no split.
+        let m = parse_tagged(p, "TRAIN, t, 0-449\nVALID, t, 500-722\nTEST, u\n").unwrap();
+        let at = |f| m.get_frame("t", f);
+        assert_eq!(
+            (at(0), at(449), at(450), at(499), at(500), at(722), at(723)),
+            (Some(Split::Train), Some(Split::Train), None, None, Some(Split::Valid), Some(Split::Valid), None)
+        );
+        assert_eq!(m.get_frame("u", 5), Some(Split::Test));
+        for bad in ["TRAIN, t, 5-3", "TRAIN, t, 0-10\nVALID, t, 10-20", "TRAIN, t, x-3", "TRAIN, t, 1-2, 3"] {
+            let e = parse_tagged(p, bad).unwrap_err().to_string();
+            assert!(e.contains("s.txt") && e.contains("line"), "{bad}: {e}");
+        }
     }
 
     #[test]

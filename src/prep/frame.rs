@@ -46,7 +46,8 @@ impl PrepConfig {
     pub fn for_dataset(dataset: Dataset) -> Self {
         let (voxel, limits) = match dataset {
             Dataset::ScanNet => (Some(0.025), [30, 30, 35]),
-            Dataset::ThreeDMatch => (None, [37, 18, 22]),
+            // TUM is a 640x480 Kinect like 3DMatch's: its settings, no voxelisation.
+            Dataset::ThreeDMatch | Dataset::Tum => (None, [37, 18, 22]),
         };
         PrepConfig {
             size: 128,

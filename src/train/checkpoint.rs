@@ -31,15 +31,41 @@ fn bytes(t: &Tensor) -> candle_core::Result<Vec<u8>> {
 
 pub fn save(path: &Path, vars: &BTreeMap<String, Var>, adam: &Adam, net: &NetConfig, state: &TrainState) -> Result<()> {
     let fail = |e: &dyn std::fmt::Display| Error::format(path, format!("cannot write checkpoint: {e}"));
-    let mut data: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (name, var) in vars {
-        data.push((name.clone(), var.dims().to_vec(), bytes(var.as_tensor()).map_err(|e| fail(&e))?));
-    }
+    let mut tensors: Vec<(String, &Tensor)> = vars.iter().map(|(n, v)| (n.clone(), v.as_tensor())).collect();
     for (prefix, moments) in [(M, &adam.m), (V, &adam.v)] {
-        for (name, t) in moments {
-            data.push((format!("{prefix}{name}"), t.dims().to_vec(), bytes(t).map_err(|e| fail(&e))?));
-        }
+        tensors.extend(moments.iter().map(|(n, t)| (format!("{prefix}{n}"), t)));
     }
+    let mut meta = BTreeMap::new();
+    meta.insert(STATE_KEY.to_string(), serde_json::to_string(state).map_err(|e| fail(&e))?);
+    meta.insert("mbf_pipe.adam".to_string(), serde_json::to_string(&(&adam.cfg, adam.step)).map_err(|e| fail(&e))?);
+    write_f32(path, &tensors, net, meta)
+}
+
+/// The network's tensors of a checkpoint, as f32, with its network config and nothing else
+/// (no optimiser moments, no run state): what `eval --checkpoint` and `train --init` need.
+/// Returns the number of tensors written.
+pub fn export_weights(src: &Path, dst: &Path) -> Result<usize> {
+    let c = load(src)?;
+    let tensors: BTreeMap<String, Tensor> = c.tensors.into_iter().collect();
+    let named: Vec<(String, &Tensor)> = tensors.iter().map(|(n, t)| (n.clone(), t)).collect();
+    write_f32(dst, &named, &c.net, BTreeMap::new())?;
+    Ok(named.len())
+}
+
+/// Tensors as f32 safetensors with the network config and `meta` as metadata, written
+/// atomically with sorted metadata (the same tensors give the same bytes).
+fn write_f32(
+    path: &Path,
+    tensors: &[(String, &Tensor)],
+    net: &NetConfig,
+    meta: BTreeMap<String, String>,
+) -> Result<()> {
+    let fail = |e: &dyn std::fmt::Display| Error::format(path, format!("cannot write weights: {e}"));
+    let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), t.dims().to_vec(), bytes(t)?)))
+        .collect::<candle_core::Result<_>>()
+        .map_err(|e| fail(&e))?;
     let views: Vec<(String, safetensors::tensor::TensorView)> = data
         .iter()
         .map(|(n, s, b)| {
@@ -47,10 +73,8 @@ pub fn save(path: &Path, vars: &BTreeMap<String, Var>, adam: &Adam, net: &NetCon
         })
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| fail(&e))?;
-    let mut meta = HashMap::new();
+    let mut meta: HashMap<String, String> = meta.into_iter().collect();
     meta.insert(CONFIG_KEY.to_string(), serde_json::to_string(net).map_err(|e| fail(&e))?);
-    meta.insert(STATE_KEY.to_string(), serde_json::to_string(state).map_err(|e| fail(&e))?);
-    meta.insert("mbf_pipe.adam".to_string(), serde_json::to_string(&(&adam.cfg, adam.step)).map_err(|e| fail(&e))?);
     let buf = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| fail(&e))?;
     crate::io::write_bytes_atomic(path, &sorted_metadata(buf).map_err(|e| fail(&e))?)
 }
@@ -137,5 +161,26 @@ mod tests {
         let back = load(&dir.path().join("c0.safetensors")).unwrap();
         assert_eq!(back.state, state);
         assert_eq!(back.tensors["a.weight"].to_vec1::<f32>().unwrap(), vec![1.0, -2.0, 3.5]);
+    }
+
+    #[test]
+    fn exported_weights_keep_the_network_and_drop_the_optimiser() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = Var::from_vec(vec![0.5f32, 4.0], 2, &Device::Cpu).unwrap();
+        let vars: BTreeMap<String, Var> = [("b.weight".to_string(), w.clone())].into_iter().collect();
+        let mut adam = Adam::new(AdamConfig::default());
+        adam.m.insert("b.weight".into(), w.as_tensor().clone());
+        adam.v.insert("b.weight".into(), w.as_tensor().clone());
+        let (src, dst) = (dir.path().join("best.safetensors"), dir.path().join("model.safetensors"));
+        let net = NetConfig::named("geometric").unwrap();
+        save(&src, &vars, &adam, &net, &TrainState { step: 3, best_val: None, best_step: None }).unwrap();
+        assert_eq!(export_weights(&src, &dst).unwrap(), 1);
+        let t = candle_core::safetensors::load(&dst, &Device::Cpu).unwrap();
+        assert_eq!(t.keys().collect::<Vec<_>>(), vec!["b.weight"]);
+        assert_eq!(t["b.weight"].to_vec1::<f32>().unwrap(), vec![0.5, 4.0]);
+        assert_eq!(crate::model::infer::checkpoint_config(&dst).unwrap(), Some(net));
+        // Weights only: not a checkpoint to resume from.
+        assert!(load(&dst).err().unwrap().to_string().contains("not a training checkpoint"));
+        assert!(std::fs::metadata(&dst).unwrap().len() < std::fs::metadata(&src).unwrap().len());
     }
 }

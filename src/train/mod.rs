@@ -50,6 +50,9 @@ pub struct TrainConfig {
     pub val_split: String,
     pub adam: AdamConfig,
     pub loss: LossConfig,
+    /// Start a new run from these weights (a checkpoint or exported weights) with a fresh
+    /// optimiser, instead of the seeded initialisation. Ignored when resuming.
+    pub init: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -68,6 +71,7 @@ impl Default for TrainConfig {
             val_split: "valid".into(),
             adam: AdamConfig::default(),
             loss: LossConfig::default(),
+            init: None,
         }
     }
 }
@@ -307,6 +311,16 @@ fn describe(pairs: &[PairRecord]) -> String {
     pairs.iter().map(|p| format!("{} {}/{}", p.sequence, p.frame0, p.frame1)).collect::<Vec<_>>().join(", ")
 }
 
+/// The weights of `path` for a new run of `net`: the same variant (k_v2g may differ).
+fn init_params(path: &Path, net: &NetConfig) -> Result<std::sync::Arc<Params>> {
+    if let Some(c) = crate::model::infer::checkpoint_config(path)? {
+        if (NetConfig { k_v2g: net.k_v2g, ..c.clone() }) != *net {
+            return Err(Error::format(path, format!("holds a {c:?} network; this run trains {net:?}")));
+        }
+    }
+    Params::from_file(path)
+}
+
 pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result<TrainSummary> {
     let net_cfg = net_config(cfg)?;
     if cfg.batch == 0 {
@@ -354,12 +368,11 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
             out.display()
         )));
     } else {
-        (
-            Params::seeded(cfg.seed),
-            Adam::new(cfg.adam.clone()),
-            TrainState { step: 0, best_val: None, best_step: None },
-            Vec::new(),
-        )
+        let params = match &cfg.init {
+            Some(p) => init_params(p, &net_cfg)?,
+            None => Params::seeded(cfg.seed),
+        };
+        (params, Adam::new(cfg.adam.clone()), TrainState { step: 0, best_val: None, best_step: None }, Vec::new())
     };
     adam.cfg = cfg.adam.clone();
     let resumed_from = (state.step > 0).then_some(state.step);
