@@ -431,7 +431,7 @@ fn write_unit(
     cfg: &PrepConfig,
     settings: String,
     row_group: usize,
-    progress: &indicatif::ProgressBar,
+    progress: &crate::progress::Progress,
 ) -> Result<Marker> {
     let path = dir.join(&u.file);
     remove_stale_temporaries(dir, &u.file)?;
