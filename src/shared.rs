@@ -12,11 +12,19 @@ pub fn shared_dir() -> Option<PathBuf> {
     p.is_dir().then_some(p)
 }
 
-/// A path inside the shared data, or None (after printing why) when absent.
+/// A path inside the shared data for a test, or None (after printing why) when there is no
+/// shared data at all. Panics, naming the file, when the shared data is there but lacks the
+/// file (a renamed golden file must fail, not skip), and when `MBF_REQUIRE_SHARED=1` (set by
+/// CI, which always has it) and there is none.
 pub fn shared_path(rel: &str) -> Option<PathBuf> {
-    match shared_dir().map(|d| d.join(rel)) {
-        Some(p) if p.exists() => Some(p),
-        _ => {
+    let required = std::env::var("MBF_REQUIRE_SHARED").is_ok_and(|v| v == "1");
+    match shared_dir() {
+        Some(d) if d.join(rel).exists() => Some(d.join(rel)),
+        Some(d) => panic!("shared data {} lacks `{rel}`", d.display()),
+        None if required => {
+            panic!("MBF_REQUIRE_SHARED=1 but no shared data: `{rel}` (set MBF_SHARED or place ../shared)")
+        }
+        None => {
             // Written to the real stderr, not eprintln!, so the test harness's output
             // capture does not hide that a test skipped (a failed write there has nowhere to go).
             use std::io::Write;
