@@ -28,8 +28,23 @@ pub struct Params {
 impl Params {
     /// Tensors read from a safetensors file with the reference's state_dict names.
     pub fn from_file(path: &Path) -> crate::error::Result<Arc<Params>> {
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| crate::error::Error::format(path, format!("cannot read weights: {e}")))?;
+        let bad = |what: String| crate::error::Error::format(path, what);
+        let tensors =
+            candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| bad(format!("cannot read weights: {e}")))?;
+        // A diverged or damaged file: refused here, not met later as NaN descriptors.
+        let mut names: Vec<&String> = tensors.keys().collect();
+        names.sort();
+        for name in names {
+            let finite = tensors[name]
+                .to_dtype(DType::F32)
+                .and_then(|t| t.flatten_all()?.to_vec1::<f32>())
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?
+                .iter()
+                .all(|x| x.is_finite());
+            if !finite {
+                return Err(bad(format!("tensor `{name}` holds NaN or infinite values")));
+            }
+        }
         Ok(Self::from_tensors(tensors))
     }
 
@@ -171,6 +186,25 @@ fn kernel_disposition(m: usize, radius: f64, rng: &mut Rng) -> Result<Vec<f64>> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weights_with_nan_or_inf_are_refused_naming_file_and_tensor() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        for (bad, value) in [(false, 1.0f32), (true, f32::NAN), (true, f32::INFINITY)] {
+            let t = Tensor::new(&[0.5f32, value], &Device::Cpu).unwrap();
+            let ok = Tensor::new(&[1f32], &Device::Cpu).unwrap();
+            let map: HashMap<String, Tensor> = [("b.weight".to_string(), t), ("a.bias".to_string(), ok)].into();
+            candle_core::safetensors::save(&map, &path).unwrap();
+            match Params::from_file(&path) {
+                Ok(_) => assert!(!bad),
+                Err(e) => {
+                    let e = e.to_string();
+                    assert!(bad && e.contains("w.safetensors") && e.contains("`b.weight`"), "{e}");
+                }
+            }
+        }
+    }
 
     /// Frozen tensors are the trainable ones' values, and ops on them record no graph (so an
     /// inference forward frees each intermediate as it goes); trainable ones do record.
