@@ -40,10 +40,10 @@ fn gt_is_exact_identity_is_the_true_motion_and_baselines_report() {
     let gt = eval(&work, Method::Gt);
     assert_eq!(gt.len(), 2, "61 frames: G = 4 strided frames -> 2 test pairs");
     for r in &gt {
-        // arccos near 1 amplifies the 1e-8 non-orthonormality of poses printed with %.8e
-        // to ~2e-3 degrees, as in the reference's formula.
+        // Rotations projected onto SO(3) and an atan2 angle: the 1e-8 non-orthonormality of
+        // poses printed with %.8e costs nothing (the reference's arccos made it ~2e-3 deg).
         assert!(
-            r.metrics.rot_err_deg < 1e-2 && r.metrics.trans_err_cm < 1e-9 && r.metrics.chamfer < 1e-9,
+            r.metrics.rot_err_deg < 1e-6 && r.metrics.trans_err_cm < 1e-9 && r.metrics.chamfer < 1e-9,
             "{:?}",
             r.metrics
         );
@@ -108,4 +108,30 @@ fn real_fixture_pairs_register_end_to_end() {
     }
     let csv = report(&files);
     assert_eq!(csv.lines().filter(|l| l.contains(",measured,")).count(), 3, "{csv}");
+}
+
+#[test]
+fn the_shipped_model_is_weights_only_and_registers_through_eval() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/pointmbf-cpu.safetensors");
+    let bytes = std::fs::read(&model).unwrap_or_else(|e| panic!("{}: {e}", model.display()));
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert!(st.len() > 100, "{} tensors", st.len());
+    for (name, t) in st.tensors() {
+        assert!(!name.starts_with("adam.") && t.dtype() == safetensors::Dtype::F32, "{name}: {:?}", t.dtype());
+    }
+    let cfg = mbf_pipe::model::infer::checkpoint_config(&model).unwrap().expect("the network config is recorded");
+    assert_eq!(mbf_pipe::model::NetConfig { k_v2g: None, ..cfg }, mbf_pipe::model::NetConfig::named("full").unwrap());
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, work) = (tmp.path().join("data"), tmp.path().join("work"));
+    let cfg = SynthConfig { scenes: 1, frames: 61, seed: 9, depth_size: (160, 120), ..SynthConfig::default() };
+    synthesize(&cfg, &root).unwrap();
+    let split = tmp.path().join("split.txt");
+    std::fs::write(&split, "TEST, scene0000_00\n").unwrap();
+    prepare_test_split(&root, &work, Some(split));
+    let opts = EvalOptions { method: Method::Pointmbf, checkpoint: Some(model), ..EvalOptions::default() };
+    let rows = evaluate(&work, &opts).unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert!(r.train_set == "pointmbf-cpu" && r.n_corr == Some(400) && r.metrics.rot_err_deg.is_finite(), "{r:?}");
+    }
 }
