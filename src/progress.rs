@@ -1,6 +1,6 @@
 //! Progress of long stages: a bar on stderr when it is a terminal; otherwise (cron, systemd,
-//! Slurm, `nohup`) a plain line on the first update, at most once a minute after it and at the
-//! end, so that an unattended run leaves a log (`MBF_PROGRESS_SECS` sets the interval).
+//! Slurm, `nohup`) a plain line once a minute and at the end, so that an unattended run leaves
+//! a log (`MBF_PROGRESS_SECS` sets the interval).
 
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
@@ -17,6 +17,7 @@ struct Plain {
     every: Duration,
     /// When and at which position the rate is measured from (a resumed run starts past 0).
     start: Option<(Instant, u64)>,
+    /// The last line's time, else the start's.
     last_line: Option<Instant>,
     len: u64,
     pos: u64,
@@ -40,7 +41,8 @@ impl Plain {
     /// The line to print now, if one is due.
     fn update(&mut self, now: Instant, end: bool) -> Option<String> {
         self.start.get_or_insert((now, self.pos));
-        let due = end || self.last_line.is_none_or(|t| now.duration_since(t) >= self.every);
+        let since = *self.last_line.get_or_insert(now);
+        let due = end || now.duration_since(since) >= self.every;
         due.then(|| {
             self.last_line = Some(now);
             self.line(now)
@@ -139,8 +141,8 @@ mod tests {
             msg: String::new(),
         };
         let t0 = Instant::now();
-        // The first update prints (a resumed run at 10 of 100).
-        assert_eq!(p.update(t0, false).unwrap(), "train: 10/100 (0.000/s)");
+        // A resumed run at 10 of 100: nothing until a minute has passed.
+        assert!(p.update(t0, false).is_none());
         p.pos = 20;
         assert!(p.update(t0 + Duration::from_secs(30), false).is_none(), "within the minute");
         p.pos = 40;
