@@ -12,6 +12,11 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
+    /// Finite, with positive focal lengths: what every reader of intrinsics requires.
+    pub fn is_valid(&self) -> bool {
+        [self.fx, self.fy, self.cx, self.cy].iter().all(|x| x.is_finite()) && self.fx > 0.0 && self.fy > 0.0
+    }
+
     pub fn matrix(&self) -> Matrix3<f64> {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
@@ -91,7 +96,7 @@ pub fn pose_3x4_row_major(p: &Pose) -> [f64; 12] {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use nalgebra::Vector3;
 
@@ -124,7 +129,7 @@ mod tests {
     }
 
     /// A pose whose rotation is scaled by 1 + `e` (as real pose files drift from rigid).
-    fn scaled(p: &Pose, e: f64) -> Pose {
+    pub(crate) fn scaled(p: &Pose, e: f64) -> Pose {
         let mut q = *p;
         q.fixed_view_mut::<3, 3>(0, 0).scale_mut(1.0 + e);
         q

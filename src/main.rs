@@ -301,9 +301,7 @@ fn parse_camera(s: &str) -> Result<Intrinsics, String> {
     let v: Vec<f64> =
         s.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x}: {e}"))).collect::<Result<_, _>>()?;
     match v[..] {
-        [fx, fy, cx, cy] if v.iter().all(|x| x.is_finite()) && fx > 0.0 && fy > 0.0 => {
-            Ok(Intrinsics { fx, fy, cx, cy })
-        }
+        [fx, fy, cx, cy] if (Intrinsics { fx, fy, cx, cy }).is_valid() => Ok(Intrinsics { fx, fy, cx, cy }),
         _ => Err("expected fx,fy,cx,cy: four finite numbers, positive focal lengths".into()),
     }
 }

@@ -111,6 +111,7 @@ fn view1_sq_distances(points0: &[[f32; 3]], points1: &[[f32; 3]], pred: &Pose, g
 mod tests {
     use super::*;
     use crate::geom::axis_angle_pose as pose;
+    use crate::geom::tests::scaled;
     use nalgebra::Vector3;
 
     #[test]
@@ -129,13 +130,6 @@ mod tests {
         let b = pose(Vector3::x(), 40.0, Vector3::new(4.0, 6.0, 3.0));
         assert!((translation_error_cm(&a, &b) - 500.0).abs() < 1e-9);
         assert_eq!(translation_error_cm(&a, &a), 0.0);
-    }
-
-    /// A pose whose rotation is scaled by 1 + `e`.
-    fn scaled(p: &Pose, e: f64) -> Pose {
-        let mut q = *p;
-        q.fixed_view_mut::<3, 3>(0, 0).scale_mut(1.0 + e);
-        q
     }
 
     #[test]

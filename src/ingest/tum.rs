@@ -167,7 +167,7 @@ pub fn parse_camera(path: &Path, text: &str) -> Result<Intrinsics> {
     match v.len() {
         4 => {
             let k = Intrinsics { fx: v[0], fy: v[1], cx: v[2], cy: v[3] };
-            if [k.fx, k.fy, k.cx, k.cy].iter().all(|x| x.is_finite()) && k.fx > 0.0 && k.fy > 0.0 {
+            if k.is_valid() {
                 Ok(k)
             } else {
                 Err(Error::format(path, "intrinsics must be finite with positive focal lengths"))

@@ -60,7 +60,7 @@ pub fn parse_intrinsics(path: &Path, text: &str) -> Result<Intrinsics> {
     };
     let v = parse_matrix(path, text, dim, dim)?;
     let k = Intrinsics { fx: v[0], fy: v[dim + 1], cx: v[2], cy: v[dim + 2] };
-    if ![k.fx, k.fy, k.cx, k.cy].iter().all(|x| x.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
+    if !k.is_valid() {
         return Err(Error::format(path, "intrinsics must be finite with positive focal lengths"));
     }
     Ok(k)
