@@ -77,7 +77,10 @@ fn gt_is_exact_identity_is_the_true_motion_and_baselines_report() {
         let rows = evaluate(&work, &opts).unwrap();
         assert_eq!(rows.len(), gt.len());
         for r in &rows {
-            assert_eq!((r.n_corr, r.fit), (Some(400), None), "{variant}");
+            // Measured as the classical methods' fit; the loop is the test RANSAC's 100 subsets.
+            let fit = r.fit.expect("every registered pair reports its fit");
+            assert_eq!((r.n_corr, fit.iterations), (Some(400), 100), "{variant}");
+            assert!((0.0..=1.0).contains(&fit.fitness) && fit.inlier_rmse_m < 0.05, "{fit:?}");
             assert!(r.features_ms > 0.0 && r.metrics.rot_err_deg.is_finite() && r.train_set == "untrained");
         }
         let again = evaluate(&work, &opts).unwrap();

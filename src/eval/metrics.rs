@@ -4,7 +4,7 @@ use crate::geom::{nearest_rotation, rigid_inverse, rotation_angle, Pose};
 use crate::prep::pyramid::filter_holes;
 use nalgebra::Matrix3;
 
-use super::cloud::{transform_points, NnIndex};
+use crate::register::cloud::{transform_points, NnIndex};
 
 /// Errors of one predicted view0->view1 transform against the ground truth.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]

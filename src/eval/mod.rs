@@ -1,8 +1,6 @@
-//! Evaluation: the Table 1 metrics per pair, their aggregation, and the classical
-//! registration baselines scored beside the model.
+//! Evaluation: the Table 1 metrics per pair and their aggregation, for the learned method
+//! and the classical baselines (`register::baseline`) alike.
 
-pub mod baselines;
-pub mod cloud;
 pub mod metrics;
 pub mod run;
 pub mod summary;

@@ -1,7 +1,6 @@
 //! `mbf-pipe eval`: register every pair of a split with one method and write a metrics
 //! row per pair. Reads the prepared shards (the pixel point maps), never the raw data.
 
-use super::baselines::Baseline;
 use super::metrics::{PairMetrics, RotationError};
 use crate::error::{Error, Result};
 use crate::geom::{pose_3x4_row_major, Pose};
@@ -12,9 +11,11 @@ use crate::pairs::{self, PairRecord};
 use crate::prep::frame::MIN_POINTS;
 use crate::prep::pyramid::filter_holes;
 use crate::prep::reader::ShardStore;
+use crate::register::baseline::Baseline;
 use crate::register::correspondences::correspondences;
+use crate::register::icp::{self, IcpConfig};
 use crate::register::ransac::{ransac, RansacConfig};
-use crate::register::{depth_mask, matched_points};
+use crate::register::{depth_mask, matched_points, Registration};
 use crate::rng::Rng;
 use rayon::prelude::*;
 use std::path::Path;
@@ -117,8 +118,8 @@ pub struct EvalRow {
     pub pred: Pose,
     pub metrics: PairMetrics,
     pub n_corr: Option<i64>,
-    /// The classical methods' fit at their estimate and their loop count (None for the
-    /// learned one, whose RANSAC has a fixed number of hypotheses).
+    /// The fit at the estimate, measured alike for every method, and the method's loop
+    /// count (None for a failed pair).
     pub fit: Option<Fit>,
     /// Why the pair could not be registered (its metrics are then NaN: a failure in every
     /// accuracy); None when it was.
@@ -128,12 +129,18 @@ pub struct EvalRow {
     pub fitting_ms: f64,
 }
 
-/// What the classical methods report of their estimate beside it.
+/// What a registration method reports of its estimate beside it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Fit {
     pub fitness: f64,
     pub inlier_rmse_m: f64,
     pub iterations: i64,
+}
+
+impl From<&Registration> for Fit {
+    fn from(r: &Registration) -> Fit {
+        Fit { fitness: r.fitness, inlier_rmse_m: r.inlier_rmse, iterations: r.iterations as i64 }
+    }
 }
 
 /// How a pair is registered: a classical baseline, or the network + ratio-test
@@ -240,9 +247,8 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
         let f1 = store.get(&p.sequence, p.frame1)?;
         // A per-pair stream: results do not depend on scheduling.
         let seed = Rng::derive(opts.seed, p.pair_id).next_u64();
-        let (mut features_ms, mut correspondences_ms, mut n_corr, mut fit) = (0.0, 0.0, None, None);
-        let t_fit;
-        let pred;
+        let (mut features_ms, mut correspondences_ms, mut n_corr) = (0.0, 0.0, None);
+        let (pred, fitting_ms, fit);
         match &registrar {
             Registrar::Baseline(b) => {
                 let (src, dst) = (filter_holes(&f0.img_pts[0]), filter_holes(&f1.img_pts[0]));
@@ -251,10 +257,10 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
                     let n = (src.len(), dst.len());
                     return Ok(failed(p, format!("too few valid depth points to register: {n:?}")));
                 }
-                t_fit = Instant::now();
+                let t = Instant::now();
                 let r = b.register(&src, &dst, &p.gt, seed);
-                fit = Some(Fit { fitness: r.fitness, inlier_rmse_m: r.inlier_rmse, iterations: r.iterations as i64 });
-                pred = r.rt;
+                fitting_ms = t.elapsed().as_secs_f64() * 1e3;
+                (pred, fit) = (r.rt, Fit::from(&r));
             }
             Registrar::Learned { net, .. } => {
                 let t = Instant::now();
@@ -281,7 +287,7 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
                     MATCHES_PER_SIDE,
                 );
                 correspondences_ms = t.elapsed().as_secs_f64() * 1e3;
-                t_fit = Instant::now();
+                let t = Instant::now();
                 let w: Vec<f64> = m.weight.iter().map(|&x| x as f64).collect();
                 if m.weight.len() < MIN_POINTS {
                     progress.inc(1);
@@ -290,10 +296,13 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
                 }
                 let cfg = RansacConfig { seed, ..RansacConfig::test() };
                 pred = ransac(&matched_points(p0, &m.idx0), &matched_points(p1, &m.idx1), &w, &cfg).rt;
+                fitting_ms = t.elapsed().as_secs_f64() * 1e3;
                 n_corr = Some(m.weight.len() as i64);
+                // Fitness and inlier RMSE as the classical methods report them.
+                let r = icp::evaluate(&filter_holes(p0), &filter_holes(p1), &pred, &IcpConfig::default());
+                fit = Fit::from(&Registration { iterations: cfg.hypotheses, ..r });
             }
         }
-        let fitting_ms = t_fit.elapsed().as_secs_f64() * 1e3;
         progress.inc(1);
         Ok(EvalRow {
             pair: p.clone(),
@@ -304,7 +313,7 @@ pub fn evaluate(work: &Path, opts: &EvalOptions) -> Result<Vec<EvalRow>> {
             metrics: PairMetrics::new(&f0.img_pts[0], &f1.img_pts[0], &pred, &p.gt, opts.rotation_error),
             pred,
             n_corr,
-            fit,
+            fit: Some(fit),
             failure: None,
             features_ms,
             correspondences_ms,

@@ -1,11 +1,18 @@
 //! Registration of one pair from its per-pixel descriptors (reference spec 4 and 5):
 //! ratio-test correspondences, then randomised weighted Procrustes.
 
+pub mod baseline;
+pub mod cloud;
 pub mod correspondences;
 pub mod diff;
+pub mod fpfh;
+pub mod icp;
 pub mod knn;
+pub mod normals;
 pub mod procrustes;
 pub mod ransac;
+#[cfg(test)]
+mod test_scene;
 
 use crate::geom::Pose;
 
@@ -38,4 +45,18 @@ pub struct Estimate {
     pub best_hypothesis: usize,
     /// Its score (lower is better), after refinement if any.
     pub score: f64,
+}
+
+/// What a registration method returns, and eval tables keep beside the errors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Registration {
+    /// Estimate mapping the source view into the destination's frame.
+    pub rt: Pose,
+    /// The method's own loop count: ICP updates, FPFH's RANSAC hypotheses (0 for none).
+    pub iterations: usize,
+    /// Fraction of source points with a destination point within ICP's correspondence
+    /// distance, at `rt`.
+    pub fitness: f64,
+    /// RMSE (m) of those pairs at `rt`.
+    pub inlier_rmse: f64,
 }

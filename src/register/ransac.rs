@@ -1,12 +1,21 @@
-//! The reference's randomised weighted Procrustes (spec 5): fit one hypothesis per random
-//! subset of the matches, score each on all matches, keep the best. Estimation and scoring
-//! are separate functions, so either can be swapped (`ransac_with_subsets`).
+//! Hypothesise-and-verify registration. [`search`] is the one RANSAC loop (parallel,
+//! deterministic, with an optional adaptive stop), shared by the learned method and FPFH.
+//! The learned method's is the reference's randomised weighted Procrustes (spec 5): fit one
+//! hypothesis per random subset of the matches, score each on all matches, keep the best.
+//! Estimation and scoring are separate functions, so either can be swapped
+//! (`ransac_with_subsets`).
 
 use super::procrustes::weighted_procrustes;
 use super::Estimate;
 use crate::geom::Pose;
 use crate::rng::Rng;
 use nalgebra::Vector3;
+use rayon::prelude::*;
+use std::cmp::Ordering;
+
+/// Hypotheses are fitted and scored in parallel batches of this many (the winner does not
+/// depend on it, nor on the thread count).
+const BATCH: usize = 1024;
 
 /// Optional polish after selection (the reference has none, so it is off by default): re-fit
 /// the estimator on the matches whose residual under the current pose is below
@@ -67,16 +76,75 @@ pub fn ransac_with_subsets<E, S>(
     refine: Option<&Refine>,
 ) -> Estimate
 where
-    E: Fn(&[[f64; 3]], &[[f64; 3]], &[f64]) -> Pose,
-    S: Fn(&Pose, &[[f64; 3]], &[[f64; 3]], &[f64]) -> f64,
+    E: Fn(&[[f64; 3]], &[[f64; 3]], &[f64]) -> Pose + Sync,
+    S: Fn(&Pose, &[[f64; 3]], &[[f64; 3]], &[f64]) -> f64 + Sync,
 {
-    let hyps = hypotheses(p, q, w, subsets, &estimate);
-    let (best_hypothesis, s) = select(&hyps, |rt| score(rt, p, q, w));
-    let mut est = Estimate { rt: hyps[best_hypothesis], best_hypothesis, score: s };
-    if let Some(refine) = refine {
-        polish(&mut est, p, q, w, refine, &estimate, &score);
+    let fit = |i: usize| Some(fit_on(p, q, w, subsets[i].iter().copied(), &estimate));
+    let (best, _) = search(subsets.len(), fit, |rt| score(rt, p, q, w), |_| usize::MAX);
+    let best = best.expect("no hypotheses");
+    match refine {
+        Some(refine) => {
+            let rt = refined(&best.rt, p, q, w, refine, &estimate);
+            Estimate { rt, best_hypothesis: best.index, score: score(&rt, p, q, w) }
+        }
+        None => Estimate { rt: best.rt, best_hypothesis: best.index, score: best.score },
     }
-    est
+}
+
+/// A fitted hypothesis of [`search`] and its score.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hypothesis<S> {
+    pub index: usize,
+    pub rt: Pose,
+    pub score: S,
+}
+
+impl<S: PartialOrd> Hypothesis<S> {
+    /// The lower score, then the earlier hypothesis: a total order, so the parallel reduction
+    /// picks what a sequential scan for the first strict minimum would. A score that does not
+    /// compare with itself (NaN) loses to any that does.
+    fn better(self, other: Self) -> Self {
+        let (early, late) = if self.index <= other.index { (self, other) } else { (other, self) };
+        let comparable = |h: &Self| h.score.partial_cmp(&h.score).is_some();
+        match late.score.partial_cmp(&early.score) {
+            Some(Ordering::Less) => late,
+            Some(_) => early,
+            None if comparable(&early) || !comparable(&late) => early,
+            None => late,
+        }
+    }
+}
+
+/// The RANSAC loop: hypothesis i is `fit(i)` (None: a degenerate sample, or one a pre-check
+/// refuses), scored by `score` (lower is better); the best by [`Hypothesis::better`] wins.
+/// Up to `max` hypotheses, fewer once `needed(best so far)` says more are pointless (an
+/// adaptive stop, checked after each batch). Returns the winner (None when nothing was
+/// fitted) and the number of hypotheses drawn.
+pub fn search<S, F, C, N>(max: usize, fit: F, score: C, needed: N) -> (Option<Hypothesis<S>>, usize)
+where
+    S: PartialOrd + Copy + Send,
+    F: Fn(usize) -> Option<Pose> + Sync,
+    C: Fn(&Pose) -> S + Sync,
+    N: Fn(&Hypothesis<S>) -> usize,
+{
+    let mut best: Option<Hypothesis<S>> = None;
+    let (mut done, mut required) = (0, max);
+    while done < required {
+        let end = (done + BATCH).min(required);
+        let batch = (done..end)
+            .into_par_iter()
+            .filter_map(|index| fit(index).map(|rt| Hypothesis { index, score: score(&rt), rt }))
+            .reduce_with(Hypothesis::better);
+        best = match (best, batch) {
+            (Some(a), Some(b)) => Some(a.better(b)),
+            (a, b) => a.or(b),
+        };
+        done = end;
+        if let Some(b) = &best {
+            required = required.min(needed(b));
+        }
+    }
+    (best, done)
 }
 
 /// The fitted pose of every subset.
@@ -100,20 +168,6 @@ where
     estimate(&ps, &qs, &ws)
 }
 
-/// Index and score of the first hypothesis with the strictly smallest score (a NaN score
-/// never wins unless all are NaN). Panics on no hypotheses.
-pub fn select(hyps: &[Pose], mut score: impl FnMut(&Pose) -> f64) -> (usize, f64) {
-    assert!(!hyps.is_empty(), "no hypotheses");
-    let mut best = (0, score(&hyps[0]));
-    for (i, h) in hyps.iter().enumerate().skip(1) {
-        let s = score(h);
-        if s < best.1 || (best.1.is_nan() && !s.is_nan()) {
-            best = (i, s);
-        }
-    }
-    best
-}
-
 fn residual(rt: &Pose, p: &[f64; 3], q: &[f64; 3]) -> f64 {
     (rt.fixed_view::<3, 3>(0, 0) * Vector3::from(*p) + rt.fixed_view::<3, 1>(0, 3) - Vector3::from(*q)).norm()
 }
@@ -129,40 +183,36 @@ pub fn corr_loss(rt: &Pose, p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64]) -> f64 {
     p.iter().zip(q).zip(w).map(|((p, q), w)| w / total * residual(rt, p, q)).sum()
 }
 
-fn polish<E, S>(est: &mut Estimate, p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64], refine: &Refine, estimate: &E, score: &S)
+/// `rt` polished by [`Refine`]: re-fit `estimate` on the matches within `inlier_distance`
+/// of the current pose, until the set stops changing or falls below 3.
+pub fn refined<E>(rt: &Pose, p: &[[f64; 3]], q: &[[f64; 3]], w: &[f64], refine: &Refine, estimate: &E) -> Pose
 where
     E: Fn(&[[f64; 3]], &[[f64; 3]], &[f64]) -> Pose,
-    S: Fn(&Pose, &[[f64; 3]], &[[f64; 3]], &[f64]) -> f64,
 {
     let inliers = |rt: &Pose| -> Vec<usize> {
         (0..p.len()).filter(|&i| residual(rt, &p[i], &q[i]) < refine.inlier_distance).collect()
     };
-    let mut set = inliers(&est.rt);
+    let mut rt = *rt;
+    let mut set = inliers(&rt);
     for _ in 0..refine.iterations {
         if set.len() < 3 {
             break;
         }
-        est.rt = fit_on(p, q, w, set.iter().copied(), estimate);
-        est.score = score(&est.rt, p, q, w);
-        let next = inliers(&est.rt);
+        rt = fit_on(p, q, w, set.iter().copied(), estimate);
+        let next = inliers(&rt);
         if next == set {
             break;
         }
         set = next;
     }
+    rt
 }
 
 #[cfg(test)]
 mod tests {
     use super::super::procrustes::tests::{apply, random_pose};
+    use super::super::test_scene::errors;
     use super::*;
-
-    /// Rotation error (degrees) and translation error (metres).
-    fn pose_error(a: &Pose, b: &Pose) -> (f64, f64) {
-        let r = a.fixed_view::<3, 3>(0, 0).transpose() * b.fixed_view::<3, 3>(0, 0);
-        let cos = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-        (cos.acos().to_degrees(), (a.fixed_view::<3, 1>(0, 3) - b.fixed_view::<3, 1>(0, 3)).norm())
-    }
 
     /// 400 matches, the first half inliers (1 mm noise), the rest random.
     fn half_outliers(rng: &mut Rng, gt: &Pose) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
@@ -197,12 +247,12 @@ mod tests {
             let low: Vec<f64> = (0..400).map(|i| if i < 200 { 1.0 } else { 1e-3 }).collect();
             for (w, cfg) in [(&equal, &small), (&low, &RansacConfig::test())] {
                 let plain = ransac(&p, &q, w, cfg);
-                let (dr, dt) = pose_error(&plain.rt, &gt);
-                assert!(dr < 1.0 && dt < 0.01, "trial {trial} {cfg:?}: {dr} deg, {dt} m");
+                let (dr, dt) = errors(&plain.rt, &gt);
+                assert!(dr < 1.0 && dt < 1.0, "trial {trial} {cfg:?}: {dr} deg, {dt} cm");
                 let refine = Refine { inlier_distance: 0.01, iterations: 5 };
                 let polished = ransac(&p, &q, w, &RansacConfig { refine: Some(refine), ..cfg.clone() });
-                let (pr, pt) = pose_error(&polished.rt, &gt);
-                assert!(pr < 0.05 && pt < 5e-4, "refined: {pr} deg, {pt} m");
+                let (pr, pt) = errors(&polished.rt, &gt);
+                assert!(pr < 0.05 && pt < 0.05, "refined: {pr} deg, {pt} cm");
             }
         }
     }
@@ -219,18 +269,37 @@ mod tests {
         assert!(draw_subsets(400, &cfg).iter().all(|s| s.len() == 80 && s.iter().all(|&i| i < 400)));
     }
 
+    /// Hypothesis i of a search whose pose carries i as its x translation.
+    fn numbered(i: usize) -> Pose {
+        crate::geom::rigid(&nalgebra::Matrix3::identity(), &Vector3::new(i as f64, 0.0, 0.0))
+    }
+
     #[test]
-    fn selection_takes_the_first_strict_minimum_and_losses_follow_the_reference() {
-        let hyps = vec![Pose::identity(); 4];
+    fn search_takes_the_first_strict_minimum_skips_refusals_and_stops_early() {
         let scores = [2.0, f64::NAN, 1.0, 1.0];
-        let mut k = 0;
-        assert_eq!(
-            select(&hyps, |_| {
-                k += 1;
-                scores[k - 1]
-            }),
-            (2, 1.0)
+        let score = |rt: &Pose| scores[rt[(0, 3)] as usize];
+        let (best, drawn) = search(4, |i| Some(numbered(i)), score, |_| usize::MAX);
+        assert_eq!((best.map(|b| (b.index, b.score)), drawn), (Some((2, 1.0)), 4));
+        // All NaN: the first; none fitted: no winner.
+        let (best, _) = search(3, |i| Some(numbered(i)), |_| f64::NAN, |_| usize::MAX);
+        assert_eq!(best.map(|b| b.index), Some(0));
+        assert_eq!(search(3, |_| None, |_| 0.0, |_| usize::MAX), (None, 3));
+        // Across batches the same order holds (ties go to the earlier), odd hypotheses are
+        // refused, and the adaptive stop ends the search at `needed` (2040 is never drawn).
+        let (best, drawn) = search(
+            100_000,
+            |i| (i % 2 == 0).then(|| numbered(i)),
+            |rt: &Pose| if [1030.0, 2040.0].contains(&rt[(0, 3)]) { 0 } else { 1 },
+            |_| BATCH + 20,
         );
+        assert_eq!((best.map(|b| (b.index, b.score)), drawn), (Some((1030, 0)), BATCH + 20));
+        let (best, _) =
+            search(3000, |i| (i % 2 == 1).then(|| numbered(i)), |rt: &Pose| 3000 - rt[(0, 3)] as usize, |_| usize::MAX);
+        assert_eq!(best.map(|b| b.index), Some(2999));
+    }
+
+    #[test]
+    fn losses_follow_the_reference() {
         let (p, q) = ([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0], [1.0, 0.0, 3.0]]);
         assert_eq!(mean_weighted_residual(&Pose::identity(), &p, &q, &[2.0, 1.0]), 2.5);
         assert!((corr_loss(&Pose::identity(), &p, &q, &[2.0, 1.0]) - 5.0 / 3.0).abs() < 1e-12);

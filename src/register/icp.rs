@@ -3,7 +3,7 @@
 use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 
-use crate::eval::cloud::{to_f64, transform_points, NnIndex};
+use super::cloud::{to_f64, transform_points, NnIndex};
 use crate::geom::Pose;
 use crate::register::procrustes::weighted_procrustes;
 
@@ -124,13 +124,8 @@ fn run(
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_scene::{self, errors};
     use super::*;
-    use crate::eval::baselines::test_scene;
-    use crate::eval::metrics::{rotation_error_deg, translation_error_cm};
-
-    fn errors(rt: &Pose, gt: &Pose) -> (f64, f64) {
-        (rotation_error_deg(rt, gt), translation_error_cm(rt, gt))
-    }
 
     #[test]
     fn point_to_plane_recovers_a_small_motion_between_two_views() {

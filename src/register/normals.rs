@@ -3,7 +3,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use crate::eval::cloud::{to_f64, NnIndex};
+use super::cloud::{to_f64, NnIndex};
 
 /// Unit normals by PCA over each point's `k` nearest neighbours (itself included): the
 /// eigenvector of the smallest covariance eigenvalue, flipped to face the camera at the

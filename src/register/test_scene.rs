@@ -8,6 +8,13 @@ use crate::rng::Rng;
 
 pub use crate::geom::axis_angle_pose as pose;
 
+/// Rotation (degrees) and translation (cm) errors of `rt` against `gt`.
+pub fn errors(rt: &Pose, gt: &Pose) -> (f64, f64) {
+    let r = rt.fixed_view::<3, 3>(0, 0).transpose() * gt.fixed_view::<3, 3>(0, 0);
+    let cos = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    (cos.acos().to_degrees(), 100.0 * (rt.fixed_view::<3, 1>(0, 3) - gt.fixed_view::<3, 1>(0, 3)).norm())
+}
+
 /// An oriented box: centre, half extents, yaw about the vertical (y) axis.
 struct Cuboid {
     centre: Vector3<f64>,
@@ -77,6 +84,6 @@ pub fn pair(gt: &Pose, seed: u64) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
 /// Two independent samplings of view 0, the second moved by `gt`: full overlap, so only the
 /// registration (not partial overlap) decides the result.
 pub fn resampled_pair(gt: &Pose, seed: u64) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let dst = crate::eval::cloud::transform_points(gt, &render(&Pose::identity(), 0.002, seed + 1));
+    let dst = super::cloud::transform_points(gt, &render(&Pose::identity(), 0.002, seed + 1));
     (render(&Pose::identity(), 0.002, seed), dst)
 }

@@ -1,4 +1,4 @@
-//! Point-cloud helpers shared by the metrics and the baselines: one kd-tree
+//! Point-cloud helpers shared by the classical baselines and the metrics: one kd-tree
 //! nearest-neighbour index (over 3-D points or FPFH features) and rigid transforms.
 
 use std::num::NonZeroUsize;

@@ -1,30 +1,12 @@
-//! Classical registration baselines of Table 1 (ICP, FPFH + RANSAC) on the two views' pixel
-//! points, holes removed. Every result maps view-0 coordinates into view 1.
-
-pub mod fpfh;
-pub mod icp;
-pub mod normals;
-#[cfg(test)]
-mod test_scene;
+//! The classical registration methods of Table 1 (ICP, FPFH + RANSAC) on the two views' pixel
+//! points, holes removed, beside the learned method. Every result maps view-0 coordinates
+//! into view 1.
 
 use crate::geom::Pose;
 
-use fpfh::{fpfh_ransac, FpfhConfig};
-use icp::{icp_point_to_plane, icp_point_to_point, IcpConfig};
-
-/// What a registration method returns, and eval tables keep beside the errors.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Registration {
-    /// Estimate mapping the source view into the destination's frame.
-    pub rt: Pose,
-    /// The method's own loop count: ICP updates, FPFH's RANSAC hypotheses (0 for none).
-    pub iterations: usize,
-    /// Fraction of source points with a destination point within ICP's correspondence
-    /// distance, at `rt`.
-    pub fitness: f64,
-    /// RMSE (m) of those pairs at `rt`.
-    pub inlier_rmse: f64,
-}
+use super::fpfh::{fpfh_ransac, FpfhConfig};
+use super::icp::{self, icp_point_to_plane, icp_point_to_point, IcpConfig};
+use super::Registration;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Baseline {
@@ -58,6 +40,7 @@ impl Baseline {
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_scene;
     use super::*;
     use nalgebra::Vector3;
 

@@ -2,19 +2,21 @@
 //! RANSAC over 3-point samples, then point-to-plane ICP on the full clouds (Rusu et al. 2009,
 //! "Fast Point Feature Histograms"; the pipeline and defaults follow Open3D's tutorial).
 
+use std::cmp::Reverse;
 use std::f64::consts::PI;
 
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use crate::eval::cloud::{to_f64, NnIndex};
+use super::cloud::{to_f64, NnIndex};
 use crate::geom::Pose;
 use crate::prep::grid::voxel_downsample;
-use crate::register::procrustes::weighted_procrustes;
 use crate::rng::Rng;
 
 use super::icp::{icp_point_to_plane, IcpConfig};
 use super::normals::estimate_normals;
+use super::procrustes::weighted_procrustes;
+use super::ransac::{refined, search, Hypothesis, Refine};
 use super::Registration;
 
 /// 11 bins for each of the three Darboux-frame angles.
@@ -22,7 +24,6 @@ pub const FPFH_BINS: usize = 33;
 const ANGLE_BINS: usize = 11;
 /// RANSAC hypotheses evaluated between early-stop checks; iteration `i` always draws from
 /// `Rng::derive(seed, i)`, so results do not depend on this or on thread scheduling.
-const RANSAC_BATCH: usize = 1024;
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FpfhConfig {
@@ -186,27 +187,12 @@ fn match_features(src: &[[f32; FPFH_BINS]], dst: &[[f32; FPFH_BINS]], mutual: bo
     )
 }
 
-/// A scored RANSAC hypothesis; ordered by inlier count, then lower squared-error sum, then
-/// earlier iteration, a total order that makes the parallel reduction deterministic.
-#[derive(Clone, Copy)]
-struct Hypothesis {
-    inliers: usize,
-    sum_sq: f64,
-    iteration: usize,
-    rt: Pose,
-}
-
-impl Hypothesis {
-    fn better(self, other: Self) -> Self {
-        let key = |h: &Self| (std::cmp::Reverse(h.inliers), h.sum_sq, h.iteration);
-        if key(&self).partial_cmp(&key(&other)) == Some(std::cmp::Ordering::Greater) {
-            other
-        } else {
-            self
-        }
-    }
-}
-
+/// Open3D's correspondence RANSAC on the shared search (`ransac::search`): hypothesis i fits
+/// three distinct correspondences drawn from `Rng::derive(seed, i)`, refused when an edge of
+/// the triangle changes length by more than `edge_length_ratio` or a sampled pair misses by
+/// more than `inlier_distance`; the most inliers win, then the lower squared-error sum; the
+/// adaptive stop follows `confidence`. The winner is re-fitted on all its inliers, as the
+/// three-point fit is noisy. Returns it (None when no sample passed) and the samples drawn.
 fn ransac(
     src: &[Vector3<f64>],
     dst: &[Vector3<f64>],
@@ -217,11 +203,13 @@ fn ransac(
     if corr.len() < 3 {
         return (None, 0);
     }
+    let (p, q): (Vec<[f64; 3]>, Vec<[f64; 3]>) =
+        corr.iter().map(|&(i, j)| (<[f64; 3]>::from(src[i]), <[f64; 3]>::from(dst[j]))).unzip();
     let max_sq = cfg.inlier_distance * cfg.inlier_distance;
     let residual_sq = |rt: &Pose, (i, j): (usize, usize)| {
         (rt.fixed_view::<3, 3>(0, 0) * src[i] + rt.fixed_view::<3, 1>(0, 3) - dst[j]).norm_squared()
     };
-    let hypothesis = |iteration: usize| -> Option<Hypothesis> {
+    let fit = |iteration: usize| -> Option<Pose> {
         let mut rng = Rng::derive(seed, iteration as u64);
         let sample: [usize; 3] = std::array::from_fn(|_| rng.below(corr.len() as u64) as usize);
         if sample[0] == sample[1] || sample[0] == sample[2] || sample[1] == sample[2] {
@@ -235,54 +223,38 @@ fn ransac(
                 return None;
             }
         }
-        let (p, q): ([[f64; 3]; 3], [[f64; 3]; 3]) =
-            (pairs.map(|(i, _)| src[i].into()), pairs.map(|(_, j)| dst[j].into()));
-        let rt = weighted_procrustes(&p, &q, &[1.0; 3]);
-        if pairs.iter().any(|&c| residual_sq(&rt, c) > max_sq) {
-            return None;
-        }
+        let rt = weighted_procrustes(&sample.map(|k| p[k]), &sample.map(|k| q[k]), &[1.0; 3]);
+        pairs.iter().all(|&c| residual_sq(&rt, c) <= max_sq).then_some(rt)
+    };
+    // Lower is better: more inliers first (Reverse), then a lower squared-error sum.
+    let score = |rt: &Pose| {
         let (mut inliers, mut sum_sq) = (0, 0.0);
         for &c in corr {
-            let r = residual_sq(&rt, c);
+            let r = residual_sq(rt, c);
             if r <= max_sq {
                 inliers += 1;
                 sum_sq += r;
             }
         }
-        Some(Hypothesis { inliers, sum_sq, iteration, rt })
+        (Reverse(inliers), sum_sq)
     };
-
-    let mut best: Option<Hypothesis> = None;
-    let (mut done, mut required) = (0, cfg.max_iterations);
-    while done < required {
-        let end = (done + RANSAC_BATCH).min(required);
-        let batch = (done..end).into_par_iter().filter_map(hypothesis).reduce_with(Hypothesis::better);
-        best = match (best, batch) {
-            (Some(a), Some(b)) => Some(a.better(b)),
-            (a, b) => a.or(b),
-        };
-        done = end;
-        if let Some(b) = best {
-            let w3 = (b.inliers as f64 / corr.len() as f64).powi(3);
-            let needed = if w3 >= 1.0 { 1.0 } else { ((1.0 - cfg.confidence).ln() / (1.0 - w3).ln()).ceil() };
-            required = required.min(needed as usize);
+    let needed = |best: &Hypothesis<(Reverse<usize>, f64)>| {
+        let w3 = (best.score.0 .0 as f64 / corr.len() as f64).powi(3);
+        if w3 >= 1.0 {
+            1
+        } else {
+            ((1.0 - cfg.confidence).ln() / (1.0 - w3).ln()).ceil() as usize
         }
-    }
-    // Refit on all inliers of the winner, as the three-point fit is noisy.
-    let Some(best) = best else { return (None, done) };
-    let (p, q): (Vec<[f64; 3]>, Vec<[f64; 3]>) = corr
-        .iter()
-        .filter(|&&c| residual_sq(&best.rt, c) <= max_sq)
-        .map(|&(i, j)| -> ([f64; 3], [f64; 3]) { (src[i].into(), dst[j].into()) })
-        .unzip();
-    (Some(weighted_procrustes(&p, &q, &vec![1.0; p.len()])), done)
+    };
+    let (best, drawn) = search(cfg.max_iterations, fit, score, needed);
+    let refit = Refine { inlier_distance: cfg.inlier_distance, iterations: 1 };
+    (best.map(|b| refined(&b.rt, &p, &q, &vec![1.0; p.len()], &refit, &weighted_procrustes)), drawn)
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_scene::{self, errors};
     use super::*;
-    use crate::eval::baselines::test_scene;
-    use crate::eval::metrics::{rotation_error_deg, translation_error_cm};
 
     #[test]
     fn pair_features_are_symmetric_and_bounded() {
@@ -308,7 +280,7 @@ mod tests {
             let still = super::super::icp::evaluate(&src, &dst, &Pose::identity(), &FpfhConfig::default().refine);
             assert!(reg.iterations > 0 && reg.fitness > 2.0 * still.fitness, "{reg:?} against {still:?}");
             let rt = reg.rt;
-            let (r, t) = (rotation_error_deg(&rt, gt), translation_error_cm(&rt, gt));
+            let (r, t) = errors(&rt, gt);
             assert!(r < 0.5 && t < 1.0, "case {k}: {r} deg {t} cm");
             if k == 0 {
                 assert_eq!(fpfh_ransac(&src, &dst, &FpfhConfig::default(), 7).rt, rt);
@@ -316,7 +288,8 @@ mod tests {
                 let (coarse, drawn) = coarse_alignment(&src, &dst, &FpfhConfig::default(), 7).unwrap();
                 let coarse = coarse.expect("a hypothesis survives");
                 assert_eq!(drawn, reg.iterations);
-                assert!(rotation_error_deg(&coarse, gt) < 5.0 && translation_error_cm(&coarse, gt) < 20.0);
+                let (r, t) = errors(&coarse, gt);
+                assert!(r < 5.0 && t < 20.0, "coarse: {r} deg {t} cm");
             }
         }
     }
