@@ -59,8 +59,34 @@ impl Default for NetConfig {
 }
 
 /// The named variants, as `--variant` spells them.
-pub const VARIANTS: [&str; 11] =
-    ["full", "visual", "geometric", "rgbd", "cat", "no-residual", "encoder", "decoder", "no-concat", "v2g", "g2v"];
+pub const VARIANTS: [&str; 15] = [
+    "full",
+    "visual",
+    "geometric",
+    "rgbd",
+    "cat",
+    "no-residual",
+    "encoder",
+    "decoder",
+    "no-concat",
+    "encoder-no-concat",
+    "decoder-no-concat",
+    "v2g",
+    "g2v",
+    "v2g-no-concat",
+    "g2v-no-concat",
+];
+
+/// Which modules the descriptor depends on, by the network's data flow (see
+/// [`NetConfig::live`]); the others are not built. Stages 0-4 are s0, s1, s2, u0 and u1;
+/// fusion s runs after stage s.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Live {
+    pub visual: [bool; 5],
+    pub geometric: [bool; 5],
+    pub g2v: [bool; 4],
+    pub v2g: [bool; 4],
+}
 
 impl NetConfig {
     /// [`NetConfig::variant`], or an error listing the known names.
@@ -84,8 +110,12 @@ impl NetConfig {
             "encoder" => NetConfig { fuse: [true, true, true, false], ..full },
             "decoder" => NetConfig { fuse: [false, false, false, true], ..full },
             "no-concat" => NetConfig { final_concat: false, ..full },
+            "encoder-no-concat" => NetConfig { fuse: [true, true, true, false], final_concat: false, ..full },
+            "decoder-no-concat" => NetConfig { fuse: [false, false, false, true], final_concat: false, ..full },
             "v2g" => NetConfig { g2v: false, ..full },
             "g2v" => NetConfig { v2g: false, ..full },
+            "v2g-no-concat" => NetConfig { g2v: false, final_concat: false, ..full },
+            "g2v-no-concat" => NetConfig { v2g: false, final_concat: false, ..full },
             _ => return None,
         })
     }
@@ -96,9 +126,52 @@ impl NetConfig {
         VARIANTS.into_iter().find(|n| NetConfig::variant(n).as_ref() == Some(&me))
     }
 
-    /// The descriptor reads the geometric branch's output.
+    /// The descriptor reads the geometric branch's output. Without the final concat, one
+    /// branch gives it: the one the other fuses into. That is the image whenever G2V runs,
+    /// and the points in a V2G-only net (the paper's V2G-only row, 91.4 % at 5 deg, beats the
+    /// visual branch alone, 89.9 %, which an image descriptor untouched by fusion would equal).
     pub fn point_descriptor(&self) -> bool {
-        self.geometric && (self.final_concat || !self.visual)
+        let g2v_runs = self.g2v && (0..4).any(|s| self.fuses(s));
+        self.geometric && (self.final_concat || !self.visual || !g2v_runs)
+    }
+
+    /// The descriptor reads the visual branch's output.
+    pub fn image_descriptor(&self) -> bool {
+        self.visual && (self.final_concat || !self.point_descriptor())
+    }
+
+    /// The modules that can reach the descriptor, found backwards from it: stage s of a
+    /// branch is needed when its output is (its fused output feeds stage s+1, the decoder
+    /// reads the encoder's fused s0 and s1 outputs as skips), and a fusion direction when
+    /// the branch it writes into is needed after it; a fusion reads both branches' inputs.
+    pub fn live(&self) -> Live {
+        // need_*[s]: the branch's output after fusion s (s = 4: the u1 output).
+        let (mut need_i, mut need_p) = ([false; 5], [false; 5]);
+        need_i[4] = self.image_descriptor();
+        need_p[4] = self.point_descriptor();
+        let mut live = Live { visual: [false; 5], geometric: [false; 5], g2v: [false; 4], v2g: [false; 4] };
+        for s in (0..5).rev() {
+            // Stage s's own output, before fusion s.
+            let (mut pre_i, mut pre_p) = (need_i[s], need_p[s]);
+            if s < 4 && self.fuses(s) {
+                live.g2v[s] = self.g2v && need_i[s];
+                live.v2g[s] = self.v2g && need_p[s];
+                pre_i |= live.g2v[s] || live.v2g[s];
+                pre_p |= live.g2v[s] || live.v2g[s];
+            }
+            live.visual[s] = self.visual && pre_i;
+            live.geometric[s] = self.geometric && pre_p;
+            // What stage s reads: the previous output, and for u0 (u1) the s1 (s0) skip.
+            for (live_s, need) in [(live.visual[s], &mut need_i), (live.geometric[s], &mut need_p)] {
+                if live_s && s > 0 {
+                    need[s - 1] = true;
+                    if s >= 3 {
+                        need[4 - s] = true;
+                    }
+                }
+            }
+        }
+        live
     }
 
     /// Fusion runs at stage `s` in the directions asked for (both branches present).

@@ -19,22 +19,23 @@ const STAGE_DIMS: [(usize, usize, usize); 4] = [(64, 128, 0), (128, 256, 1), (25
 const TAGS: [&str; 4] = ["pre", "ds0", "ds1", "up0"];
 pub const FEAT_DIM: usize = 32;
 
+/// A branch's stages after s0 are absent where nothing that reaches the descriptor reads
+/// them (`NetConfig::live`); an absent stage's output is None from there on.
 struct Visual {
     inconv: ConvBlock,
     layer1: Layer,
-    layer2: Layer,
-    layer3: Layer,
-    up1: UpBlock,
-    up2: UpBlock,
-    outconv: ConvBlock,
+    layer2: Option<Layer>,
+    layer3: Option<Layer>,
+    up1: Option<UpBlock>,
+    /// Stage u1: the last up block and the output conv.
+    head: Option<(UpBlock, ConvBlock)>,
 }
 
 struct Geometric {
     pre: (Simple, Resnetb),
-    ds0: [Resnetb; 3],
-    ds1: [Resnetb; 3],
-    up0: Unary,
-    /// The last decoder block, absent when the descriptor does not read the points.
+    ds0: Option<[Resnetb; 3]>,
+    ds1: Option<[Resnetb; 3]>,
+    up0: Option<Unary>,
     up1: Option<Linear>,
 }
 
@@ -52,39 +53,58 @@ impl PointMbf {
         if !cfg.visual && !cfg.geometric {
             candle_core::bail!("a network needs the visual or the geometric branch");
         }
+        let live = cfg.live();
+        for (on, reached, name) in
+            [(cfg.visual, live.visual[0], "visual"), (cfg.geometric, live.geometric[0], "geometric")]
+        {
+            if on && !reached {
+                candle_core::bail!(
+                    "the {name} branch cannot reach the descriptor (no fusion out of it, no final concat): switch it off"
+                );
+            }
+        }
+        let r = RADII;
+        let resnetbs = |vb: VarBuilder, dims: [(usize, usize, f64, bool); 3]| -> Result<[Resnetb; 3]> {
+            let b = |i: usize| Resnetb::new(dims[i].0, dims[i].1, dims[i].2, dims[i].3, &vb.pp(i));
+            Ok([b(0)?, b(1)?, b(2)?])
+        };
+        let (lv, lg) = (&live.visual, &live.geometric);
         let visual = match cfg.visual {
             true => Some(Visual {
                 inconv: ConvBlock::new(if cfg.rgbd_input { 4 } else { 3 }, 64, 3, true, &vb.pp("cnn_pre_stages.0"))?,
                 layer1: Layer::new(64, 64, 1, &vb.pp("cnn_pre_stages.1"))?,
-                layer2: Layer::new(64, 128, 2, &vb.pp("cnn_ds_0"))?,
-                layer3: Layer::new(128, 256, 2, &vb.pp("cnn_ds_1"))?,
-                up1: UpBlock::new(384, 128, &vb.pp("cnn_up_0"))?,
-                up2: UpBlock::new(192, 64, &vb.pp("cnn_up_1.0"))?,
-                outconv: ConvBlock::new(64, FEAT_DIM, 1, false, &vb.pp("cnn_up_1.1"))?,
+                layer2: lv[1].then(|| Layer::new(64, 128, 2, &vb.pp("cnn_ds_0"))).transpose()?,
+                layer3: lv[2].then(|| Layer::new(128, 256, 2, &vb.pp("cnn_ds_1"))).transpose()?,
+                up1: lv[3].then(|| UpBlock::new(384, 128, &vb.pp("cnn_up_0"))).transpose()?,
+                head: match lv[4] {
+                    true => Some((
+                        UpBlock::new(192, 64, &vb.pp("cnn_up_1.0"))?,
+                        ConvBlock::new(64, FEAT_DIM, 1, false, &vb.pp("cnn_up_1.1"))?,
+                    )),
+                    false => None,
+                },
             }),
             false => None,
         };
         let geometric = match cfg.geometric {
             true => {
-                let (p, d0, d1) = (vb.pp("pcd_pre_stages"), vb.pp("pcd_ds_0"), vb.pp("pcd_ds_1"));
-                let r = RADII;
+                let p = vb.pp("pcd_pre_stages");
                 Some(Geometric {
                     pre: (Simple::new(1, 64, r[0], &p.pp(0))?, Resnetb::new(64, 128, r[0], false, &p.pp(1))?),
-                    ds0: [
-                        Resnetb::new(128, 128, r[0], true, &d0.pp(0))?,
-                        Resnetb::new(128, 256, r[1], false, &d0.pp(1))?,
-                        Resnetb::new(256, 256, r[1], false, &d0.pp(2))?,
-                    ],
-                    ds1: [
-                        Resnetb::new(256, 256, r[1], true, &d1.pp(0))?,
-                        Resnetb::new(256, 512, r[2], false, &d1.pp(1))?,
-                        Resnetb::new(512, 512, r[2], false, &d1.pp(2))?,
-                    ],
-                    up0: Unary::new(768, 256, true, &vb.pp("pcd_up_0.1"))?,
-                    up1: match cfg.point_descriptor() {
-                        true => Some(Linear::new(384, FEAT_DIM, false, &vb.pp("pcd_up_1.1.mlp"))?),
-                        false => None,
-                    },
+                    ds0: lg[1]
+                        .then(|| {
+                            let dims = [(128, 128, r[0], true), (128, 256, r[1], false), (256, 256, r[1], false)];
+                            resnetbs(vb.pp("pcd_ds_0"), dims)
+                        })
+                        .transpose()?,
+                    ds1: lg[2]
+                        .then(|| {
+                            let dims = [(256, 256, r[1], true), (256, 512, r[2], false), (512, 512, r[2], false)];
+                            resnetbs(vb.pp("pcd_ds_1"), dims)
+                        })
+                        .transpose()?,
+                    up0: lg[3].then(|| Unary::new(768, 256, true, &vb.pp("pcd_up_0.1"))).transpose()?,
+                    up1: lg[4].then(|| Linear::new(384, FEAT_DIM, false, &vb.pp("pcd_up_1.1.mlp"))).transpose()?,
                 })
             }
             false => None,
@@ -92,18 +112,15 @@ impl PointMbf {
         let mut g2v: [Option<G2v>; 4] = Default::default();
         let mut v2g: [Option<V2g>; 4] = Default::default();
         for (s, &(ci, cp, _)) in STAGE_DIMS.iter().enumerate() {
-            if cfg.fuses(s) {
-                let name = super::config::STAGES[s];
-                if cfg.g2v {
-                    g2v[s] = Some(G2v::new(ci, cp, &vb.pp(format!("fuse_p2i_{name}")))?);
-                }
-                // After u0 the points feed only the descriptor.
-                if cfg.v2g && (s < 3 || cfg.point_descriptor()) {
-                    v2g[s] = Some(V2g::new(ci, cp, &vb.pp(format!("fuse_i2p_{name}")))?);
-                }
+            let name = super::config::STAGES[s];
+            if live.g2v[s] {
+                g2v[s] = Some(G2v::new(ci, cp, &vb.pp(format!("fuse_p2i_{name}")))?);
+            }
+            if live.v2g[s] {
+                v2g[s] = Some(V2g::new(ci, cp, &vb.pp(format!("fuse_i2p_{name}")))?);
             }
         }
-        let map = match cfg.final_concat && cfg.visual && cfg.geometric {
+        let map = match cfg.image_descriptor() && cfg.point_descriptor() {
             true => Some(Linear::new(2 * FEAT_DIM, FEAT_DIM, true, &vb.pp("map.map"))?),
             false => None,
         };
@@ -180,24 +197,30 @@ impl PointMbf {
         let (skip_i1, skip_p1) = (fi.clone(), fp.clone());
         self.down(2, b, &mut fp, &mut fi, ctx)?;
         // Stage u0.
-        if let (Some(v), Some(x), Some(skip)) = (&self.visual, fi.as_ref(), skip_i1.as_ref()) {
-            let (y, up) = v.up1.forward(x, skip, ctx)?;
-            ctx.record("up0.cnn.interp", &up);
-            ctx.record("up0.cnn.up1", &y);
-            fi = Some(y);
-        }
-        if let (Some(g), Some(x), Some(skip)) = (&self.geometric, fp.as_ref(), skip_p1.as_ref()) {
-            let y = g.up0.forward_up_cat(x, &lv[1], skip)?;
-            ctx.record("up0.pcd.dec1", &y);
-            fp = Some(y);
-        }
+        fi = match (self.visual.as_ref().and_then(|v| v.up1.as_ref()), fi.as_ref(), skip_i1.as_ref()) {
+            (Some(up1), Some(x), Some(skip)) => {
+                let (y, up) = up1.forward(x, skip, ctx)?;
+                ctx.record("up0.cnn.interp", &up);
+                ctx.record("up0.cnn.up1", &y);
+                Some(y)
+            }
+            _ => None,
+        };
+        fp = match (self.geometric.as_ref().and_then(|g| g.up0.as_ref()), fp.as_ref(), skip_p1.as_ref()) {
+            (Some(up0), Some(x), Some(skip)) => {
+                let y = up0.forward_up_cat(x, &lv[1], skip)?;
+                ctx.record("up0.pcd.dec1", &y);
+                Some(y)
+            }
+            _ => None,
+        };
         self.fuse(3, b, &mut fp, &mut fi, ctx)?;
         // Stage u1 (no fusion) and the final per-pixel descriptor.
-        let img = match (&self.visual, fi.as_ref(), skip_i0.as_ref()) {
-            (Some(v), Some(x), Some(skip)) => {
-                let (y, _) = v.up2.forward(x, skip, ctx)?;
+        let img = match (self.visual.as_ref().and_then(|v| v.head.as_ref()), fi.as_ref(), skip_i0.as_ref()) {
+            (Some((up2, outconv)), Some(x), Some(skip)) => {
+                let (y, _) = up2.forward(x, skip, ctx)?;
                 ctx.record("up1.cnn.up2", &y);
-                let y = v.outconv.forward(&y, ctx)?;
+                let y = outconv.forward(&y, ctx)?;
                 ctx.record("up1.cnn.outconv", &y);
                 Some(y)
             }
@@ -226,22 +249,28 @@ impl PointMbf {
     /// Encoder stage s (1 or 2): a strided ResNet layer and three KPFCN blocks, then fusion.
     fn down(&self, s: usize, b: &NetBatch, fp: &mut Option<Tensor>, fi: &mut Option<Tensor>, ctx: &Ctx) -> Result<()> {
         let tag = TAGS[s];
-        if let (Some(v), Some(x)) = (&self.visual, fi.as_ref()) {
-            let layer = if s == 1 { &v.layer2 } else { &v.layer3 };
-            let y = layer.forward(x, ctx)?;
-            ctx.record(&format!("{tag}.cnn.layer{}", s + 1), &y);
-            *fi = Some(y);
-        }
-        if let (Some(g), Some(x)) = (&self.geometric, fp.as_ref()) {
-            let blocks = if s == 1 { &g.ds0 } else { &g.ds1 };
-            let mut y = blocks[0].forward(x, &b.levels[s - 1], Some(&b.levels[s]))?;
-            ctx.record(&format!("{tag}.pcd.block{}", 3 * s - 1), &y);
-            for (j, blk) in blocks[1..].iter().enumerate() {
-                y = blk.forward(&y, &b.levels[s], None)?;
-                ctx.record(&format!("{tag}.pcd.block{}", 3 * s + j), &y);
+        let layer = self.visual.as_ref().and_then(|v| if s == 1 { v.layer2.as_ref() } else { v.layer3.as_ref() });
+        *fi = match (layer, fi.as_ref()) {
+            (Some(layer), Some(x)) => {
+                let y = layer.forward(x, ctx)?;
+                ctx.record(&format!("{tag}.cnn.layer{}", s + 1), &y);
+                Some(y)
             }
-            *fp = Some(y);
-        }
+            _ => None,
+        };
+        let blocks = self.geometric.as_ref().and_then(|g| if s == 1 { g.ds0.as_ref() } else { g.ds1.as_ref() });
+        *fp = match (blocks, fp.as_ref()) {
+            (Some(blocks), Some(x)) => {
+                let mut y = blocks[0].forward(x, &b.levels[s - 1], Some(&b.levels[s]))?;
+                ctx.record(&format!("{tag}.pcd.block{}", 3 * s - 1), &y);
+                for (j, blk) in blocks[1..].iter().enumerate() {
+                    y = blk.forward(&y, &b.levels[s], None)?;
+                    ctx.record(&format!("{tag}.pcd.block{}", 3 * s + j), &y);
+                }
+                Some(y)
+            }
+            _ => None,
+        };
         self.fuse(s, b, fp, fi, ctx)
     }
 }
@@ -298,13 +327,44 @@ pub(crate) mod tests {
             let has = |p: &str| vars.keys().any(|k| k.starts_with(p));
             assert_eq!(has("cnn_"), cfg.visual, "{name}");
             assert_eq!(has("pcd_"), cfg.geometric, "{name}");
-            assert_eq!(has("fuse_p2i"), (0..4).any(|s| cfg.fuses(s)) && cfg.g2v, "{name}");
-            assert_eq!(has("fuse_i2p"), (0..4).any(|s| cfg.fuses(s)) && cfg.v2g, "{name}");
-            assert_eq!(has("fuse_p2i_up_0"), cfg.fuses(3) && cfg.g2v, "{name}");
-            assert_eq!(has("fuse_i2p_ds_0"), cfg.fuses(0) && cfg.v2g, "{name}");
-            assert_eq!(has("fuse_i2p_up_0"), cfg.fuses(3) && cfg.v2g && cfg.point_descriptor(), "{name}");
-            assert_eq!(has("pcd_up_1"), cfg.point_descriptor(), "{name}");
-            assert_eq!(has("map."), cfg.final_concat && cfg.visual && cfg.geometric, "{name}");
+            let live = cfg.live();
+            for (s, stage) in crate::model::config::STAGES.iter().enumerate() {
+                assert_eq!(has(&format!("fuse_p2i_{stage}")), live.g2v[s], "{name} {stage}");
+                assert_eq!(has(&format!("fuse_i2p_{stage}")), live.v2g[s], "{name} {stage}");
+            }
+            // The variants where part of the network cannot reach the descriptor, and the
+            // modules left out of each by hand from the data flow.
+            let cut: &[&str] = match name {
+                "no-concat" => &["pcd_up_1", "fuse_i2p_up_0", "map."],
+                "encoder-no-concat" => {
+                    &["pcd_up_0", "pcd_up_1", "fuse_i2p_ds_2", "fuse_i2p_up_0", "fuse_p2i_up_0", "map."]
+                }
+                "decoder-no-concat" => &[
+                    "pcd_up_1",
+                    "fuse_i2p_ds_0",
+                    "fuse_i2p_ds_1",
+                    "fuse_i2p_ds_2",
+                    "fuse_i2p_up_0",
+                    "map.",
+                    "fuse_p2i_ds",
+                ],
+                "v2g-no-concat" => &["cnn_up_1", "fuse_p2i", "map."],
+                "g2v-no-concat" => &["pcd_up_1", "fuse_i2p", "map."],
+                _ => &[],
+            };
+            if !cut.is_empty() {
+                let branches = ["cnn_pre_stages", "cnn_ds_0", "cnn_ds_1", "cnn_up_0", "cnn_up_1", "pcd_pre_stages"];
+                for m in branches.iter().chain(&["pcd_ds_0", "pcd_ds_1", "pcd_up_0", "pcd_up_1", "map."]) {
+                    assert_eq!(has(m), !cut.contains(m), "{name}: {m}");
+                }
+                for c in cut {
+                    assert!(!has(c), "{name} builds {c}, which cannot reach its descriptor");
+                }
+                assert!(has("fuse_"), "{name} fuses");
+            } else if cfg.visual && cfg.geometric {
+                assert!(cfg.image_descriptor() && cfg.point_descriptor(), "{name}: both branches give the descriptor");
+                assert!(has("cnn_up_1") && has("pcd_up_1") && has("map."), "{name}");
+            }
             if name != "full" {
                 let d = (&f - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
                 assert!(d > 1e-4, "{name} computes the same features as the full model");
