@@ -37,6 +37,12 @@ pub struct NetConfig {
     /// The final per-pixel concat + Linear(64 -> 32); without it the visual branch's output
     /// (or the geometric one's, gathered per pixel, in a geometric-only net) is the descriptor.
     pub final_concat: bool,
+    /// Cross-attention from the image into the points at each of STAGES (Table 2, "Trans";
+    /// `fusion::CrossAttention`), beside or in place of the bidirectional fusion.
+    pub attention: [bool; 4],
+    /// The final fusion by DenseFusion's head in place of the concat + Linear (Table 2, "DF";
+    /// `fusion::DenseFusion`); needs both branches' descriptors.
+    pub dense_fusion: bool,
     /// Image neighbours per point read by V2G (the i2p table's first columns): 16 in training,
     /// 32 at test. None reads the table's full width.
     pub k_v2g: Option<usize>,
@@ -53,13 +59,15 @@ impl Default for NetConfig {
             v2g: true,
             residual: true,
             final_concat: true,
+            attention: [false; 4],
+            dense_fusion: false,
             k_v2g: None,
         }
     }
 }
 
 /// The named variants, as `--variant` spells them.
-pub const VARIANTS: [&str; 15] = [
+pub const VARIANTS: [&str; 17] = [
     "full",
     "visual",
     "geometric",
@@ -75,6 +83,8 @@ pub const VARIANTS: [&str; 15] = [
     "g2v",
     "v2g-no-concat",
     "g2v-no-concat",
+    "df",
+    "trans",
 ];
 
 /// Which modules the descriptor depends on, by the network's data flow (see
@@ -86,6 +96,7 @@ pub struct Live {
     pub geometric: [bool; 5],
     pub g2v: [bool; 4],
     pub v2g: [bool; 4],
+    pub attention: [bool; 4],
 }
 
 impl NetConfig {
@@ -116,6 +127,10 @@ impl NetConfig {
             "g2v" => NetConfig { v2g: false, ..full },
             "v2g-no-concat" => NetConfig { g2v: false, final_concat: false, ..full },
             "g2v-no-concat" => NetConfig { v2g: false, final_concat: false, ..full },
+            // The other fusion strategies of Table 2, each on the CAT network.
+            "df" => NetConfig { dense_fusion: true, ..no_fusion },
+            // "High-level features": the encoder's two down-sampled stages.
+            "trans" => NetConfig { attention: [false, true, true, false], ..no_fusion },
             _ => return None,
         })
     }
@@ -135,6 +150,11 @@ impl NetConfig {
         self.geometric && (self.final_concat || !self.visual || !g2v_runs)
     }
 
+    /// Cross-attention runs at stage `s` (both branches present).
+    pub fn attends(&self, s: usize) -> bool {
+        self.visual && self.geometric && self.attention[s]
+    }
+
     /// The descriptor reads the visual branch's output.
     pub fn image_descriptor(&self) -> bool {
         self.visual && (self.final_concat || !self.point_descriptor())
@@ -149,15 +169,18 @@ impl NetConfig {
         let (mut need_i, mut need_p) = ([false; 5], [false; 5]);
         need_i[4] = self.image_descriptor();
         need_p[4] = self.point_descriptor();
-        let mut live = Live { visual: [false; 5], geometric: [false; 5], g2v: [false; 4], v2g: [false; 4] };
+        let mut live =
+            Live { visual: [false; 5], geometric: [false; 5], g2v: [false; 4], v2g: [false; 4], attention: [false; 4] };
         for s in (0..5).rev() {
             // Stage s's own output, before fusion s.
             let (mut pre_i, mut pre_p) = (need_i[s], need_p[s]);
-            if s < 4 && self.fuses(s) {
-                live.g2v[s] = self.g2v && need_i[s];
-                live.v2g[s] = self.v2g && need_p[s];
-                pre_i |= live.g2v[s] || live.v2g[s];
-                pre_p |= live.g2v[s] || live.v2g[s];
+            if s < 4 {
+                live.g2v[s] = self.fuses(s) && self.g2v && need_i[s];
+                live.v2g[s] = self.fuses(s) && self.v2g && need_p[s];
+                live.attention[s] = self.attends(s) && need_p[s];
+                let any = live.g2v[s] || live.v2g[s] || live.attention[s];
+                pre_i |= any;
+                pre_p |= any;
             }
             live.visual[s] = self.visual && pre_i;
             live.geometric[s] = self.geometric && pre_p;

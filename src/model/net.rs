@@ -3,7 +3,7 @@
 //! reference's state_dict keys.
 
 use super::batch::NetBatch;
-use super::fusion::{image_rows, G2v, V2g};
+use super::fusion::{image_rows, CrossAttention, DenseFusion, G2v, V2g};
 use super::kpconv::{Linear, Resnetb, Simple, Unary};
 use super::visual::{ConvBlock, Layer, UpBlock};
 use super::{Ctx, NetConfig};
@@ -45,7 +45,10 @@ pub struct PointMbf {
     geometric: Option<Geometric>,
     g2v: [Option<G2v>; 4],
     v2g: [Option<V2g>; 4],
+    attention: [Option<CrossAttention>; 4],
+    /// The final fusion of the two descriptors: concat + Linear, or DenseFusion's head.
     map: Option<Linear>,
+    dense: Option<DenseFusion>,
 }
 
 impl PointMbf {
@@ -111,6 +114,7 @@ impl PointMbf {
         };
         let mut g2v: [Option<G2v>; 4] = Default::default();
         let mut v2g: [Option<V2g>; 4] = Default::default();
+        let mut attention: [Option<CrossAttention>; 4] = Default::default();
         for (s, &(ci, cp, _)) in STAGE_DIMS.iter().enumerate() {
             let name = super::config::STAGES[s];
             if live.g2v[s] {
@@ -119,12 +123,20 @@ impl PointMbf {
             if live.v2g[s] {
                 v2g[s] = Some(V2g::new(ci, cp, &vb.pp(format!("fuse_i2p_{name}")))?);
             }
+            if live.attention[s] {
+                attention[s] = Some(CrossAttention::new(ci, cp, &vb.pp(format!("attend_i2p_{name}")))?);
+            }
         }
-        let map = match cfg.image_descriptor() && cfg.point_descriptor() {
+        let both = cfg.image_descriptor() && cfg.point_descriptor();
+        if cfg.dense_fusion && !both {
+            candle_core::bail!("DF fuses the two branches' descriptors: it needs both and the final concat");
+        }
+        let map = match both && !cfg.dense_fusion {
             true => Some(Linear::new(2 * FEAT_DIM, FEAT_DIM, true, &vb.pp("map.map"))?),
             false => None,
         };
-        Ok(PointMbf { cfg: cfg.clone(), visual, geometric, g2v, v2g, map })
+        let dense = cfg.dense_fusion.then(|| DenseFusion::new(FEAT_DIM, &vb.pp("dense_fusion"))).transpose()?;
+        Ok(PointMbf { cfg: cfg.clone(), visual, geometric, g2v, v2g, attention, map, dense })
     }
 
     pub fn config(&self) -> &NetConfig {
@@ -142,6 +154,11 @@ impl PointMbf {
                 None => lv.i2p.clone(),
             };
             let dp = self.v2g[s].as_ref().map(|m| m.forward(p, i, &i2p, ctx, tag)).transpose()?;
+            let da = self.attention[s].as_ref().map(|m| m.forward(p, i, &i2p, ctx, tag)).transpose()?;
+            let dp = match (dp, da) {
+                (Some(d), Some(a)) => Some((d + a)?),
+                (d, a) => d.or(a),
+            };
             let merge = |x: &Tensor, d: Option<Tensor>| -> Result<Tensor> {
                 match (d, self.cfg.residual) {
                     (Some(d), true) => x + d,
@@ -235,11 +252,12 @@ impl PointMbf {
             _ => None,
         };
         // The image descriptor stays in planes: the final map reads them as pixel rows.
-        let f = match (img, pix, &self.map) {
-            (Some(i), Some(p), Some(map)) => map.forward_cat(&i, &p)?,
-            (Some(i), _, _) => image_rows(&i)?,
-            (None, Some(p), _) => p,
-            (None, None, _) => candle_core::bail!("no branch produced features"),
+        let f = match (img, pix, &self.map, &self.dense) {
+            (Some(i), Some(p), _, Some(dense)) => dense.forward(&i, &p, ctx)?,
+            (Some(i), Some(p), Some(map), _) => map.forward_cat(&i, &p)?,
+            (Some(i), _, _, _) => image_rows(&i)?,
+            (None, Some(p), _, _) => p,
+            (None, None, _, _) => candle_core::bail!("no branch produced features"),
         };
         let f = f.reshape((b.views(), b.size * b.size, FEAT_DIM))?;
         ctx.record("final.pcs_F", &f);
@@ -331,7 +349,9 @@ pub(crate) mod tests {
             for (s, stage) in crate::model::config::STAGES.iter().enumerate() {
                 assert_eq!(has(&format!("fuse_p2i_{stage}")), live.g2v[s], "{name} {stage}");
                 assert_eq!(has(&format!("fuse_i2p_{stage}")), live.v2g[s], "{name} {stage}");
+                assert_eq!(has(&format!("attend_i2p_{stage}")), name == "trans" && (s == 1 || s == 2), "{name}");
             }
+            assert_eq!(has("dense_fusion"), name == "df", "{name}");
             // The variants where part of the network cannot reach the descriptor, and the
             // modules left out of each by hand from the data flow.
             let cut: &[&str] = match name {
@@ -363,7 +383,7 @@ pub(crate) mod tests {
                 assert!(has("fuse_"), "{name} fuses");
             } else if cfg.visual && cfg.geometric {
                 assert!(cfg.image_descriptor() && cfg.point_descriptor(), "{name}: both branches give the descriptor");
-                assert!(has("cnn_up_1") && has("pcd_up_1") && has("map."), "{name}");
+                assert!(has("cnn_up_1") && has("pcd_up_1") && has("map.") != cfg.dense_fusion, "{name}");
             }
             if name != "full" {
                 let d = (&f - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
