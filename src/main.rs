@@ -224,8 +224,9 @@ enum Cmd {
         /// it the network is untrained (seeded).
         #[arg(long)]
         checkpoint: Option<PathBuf>,
-        /// Network variant (full, visual, geometric, rgbd, cat, no-residual, encoder, decoder,
-        /// no-concat, v2g, g2v); default: the checkpoint's own, else full.
+        /// Network variant (full, visual, geometric, rgbd, llt, cat, df, trans, no-residual,
+        /// encoder, decoder, no-concat, encoder-no-concat, decoder-no-concat, v2g, g2v,
+        /// v2g-no-concat, g2v-no-concat); default: the checkpoint's own, else full.
         #[arg(long)]
         variant: Option<String>,
         /// Image neighbours per point in V2G at test (1..32; default the prepared table's 32).

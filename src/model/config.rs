@@ -24,6 +24,9 @@ pub struct NetConfig {
     pub visual: bool,
     /// The geometric (KPFCN) branch.
     pub geometric: bool,
+    /// LLT's depth-guided dilated-convolution encoder as the visual branch (Table 2, "Visual
+    /// (LLT)"; `llt::Llt`), in a visual-only net.
+    pub llt: bool,
     /// Depth as a 4th input channel of the visual branch (Table 2, "Visual (RGB-D)").
     pub rgbd_input: bool,
     /// Bidirectional fusion at each of STAGES.
@@ -53,6 +56,7 @@ impl Default for NetConfig {
         NetConfig {
             visual: true,
             geometric: true,
+            llt: false,
             rgbd_input: false,
             fuse: [true; 4],
             g2v: true,
@@ -67,7 +71,7 @@ impl Default for NetConfig {
 }
 
 /// The named variants, as `--variant` spells them.
-pub const VARIANTS: [&str; 17] = [
+pub const VARIANTS: [&str; 18] = [
     "full",
     "visual",
     "geometric",
@@ -85,6 +89,7 @@ pub const VARIANTS: [&str; 17] = [
     "g2v-no-concat",
     "df",
     "trans",
+    "llt",
 ];
 
 /// Which modules the descriptor depends on, by the network's data flow (see
@@ -116,6 +121,7 @@ impl NetConfig {
             "visual" => NetConfig { geometric: false, final_concat: false, ..no_fusion },
             "geometric" => NetConfig { visual: false, final_concat: false, ..no_fusion },
             "rgbd" => NetConfig { geometric: false, rgbd_input: true, final_concat: false, ..no_fusion },
+            "llt" => NetConfig { geometric: false, llt: true, final_concat: false, ..no_fusion },
             "cat" => no_fusion,
             "no-residual" => NetConfig { residual: false, ..full },
             "encoder" => NetConfig { fuse: [true, true, true, false], ..full },

@@ -6,6 +6,7 @@ pub mod config;
 pub mod fusion;
 pub mod infer;
 pub mod kpconv;
+pub mod llt;
 pub mod net;
 pub mod params;
 pub mod visual;

@@ -5,6 +5,7 @@
 use super::batch::NetBatch;
 use super::fusion::{image_rows, CrossAttention, DenseFusion, G2v, V2g};
 use super::kpconv::{Linear, Resnetb, Simple, Unary};
+use super::llt::Llt;
 use super::visual::{ConvBlock, Layer, UpBlock};
 use super::{Ctx, NetConfig};
 use crate::kernels::gather::gather_rows;
@@ -41,6 +42,8 @@ struct Geometric {
 
 pub struct PointMbf {
     cfg: NetConfig,
+    /// LLT's encoder in place of the ResNet U-Net, in a visual-only net.
+    llt: Option<Llt>,
     visual: Option<Visual>,
     geometric: Option<Geometric>,
     g2v: [Option<G2v>; 4],
@@ -55,6 +58,9 @@ impl PointMbf {
     pub fn new(cfg: &NetConfig, vb: &VarBuilder) -> Result<Self> {
         if !cfg.visual && !cfg.geometric {
             candle_core::bail!("a network needs the visual or the geometric branch");
+        }
+        if cfg.llt && (cfg.geometric || cfg.rgbd_input || !cfg.visual) {
+            candle_core::bail!("LLT's encoder is a visual-only network (depth is its own input)");
         }
         let live = cfg.live();
         for (on, reached, name) in
@@ -72,7 +78,8 @@ impl PointMbf {
             Ok([b(0)?, b(1)?, b(2)?])
         };
         let (lv, lg) = (&live.visual, &live.geometric);
-        let visual = match cfg.visual {
+        let llt = cfg.llt.then(|| Llt::new(vb)).transpose()?;
+        let visual = match cfg.visual && !cfg.llt {
             true => Some(Visual {
                 inconv: ConvBlock::new(if cfg.rgbd_input { 4 } else { 3 }, 64, 3, true, &vb.pp("cnn_pre_stages.0"))?,
                 layer1: Layer::new(64, 64, 1, &vb.pp("cnn_pre_stages.1"))?,
@@ -136,7 +143,7 @@ impl PointMbf {
             false => None,
         };
         let dense = cfg.dense_fusion.then(|| DenseFusion::new(FEAT_DIM, &vb.pp("dense_fusion"))).transpose()?;
-        Ok(PointMbf { cfg: cfg.clone(), visual, geometric, g2v, v2g, attention, map, dense })
+        Ok(PointMbf { cfg: cfg.clone(), llt, visual, geometric, g2v, v2g, attention, map, dense })
     }
 
     pub fn config(&self) -> &NetConfig {
@@ -180,6 +187,12 @@ impl PointMbf {
 
     /// Per-pixel descriptors [2B, H W, 32] (slot-major, pixel v W + u), not normalised.
     pub fn forward(&self, b: &NetBatch, ctx: &Ctx) -> Result<Tensor> {
+        if let Some(llt) = &self.llt {
+            let f =
+                image_rows(&llt.forward(&b.rgb, &b.depth, ctx)?)?.reshape((b.views(), b.size * b.size, FEAT_DIM))?;
+            ctx.record("final.pcs_F", &f);
+            return Ok(f);
+        }
         let lv = &b.levels;
         let input = match self.cfg.rgbd_input {
             true => cat1(&b.rgb, &b.depth)?,
@@ -343,7 +356,8 @@ pub(crate) mod tests {
                 assert!(g.is_finite(), "{name}: {n} gradient {g}");
             }
             let has = |p: &str| vars.keys().any(|k| k.starts_with(p));
-            assert_eq!(has("cnn_"), cfg.visual, "{name}");
+            assert_eq!(has("cnn_"), cfg.visual && !cfg.llt, "{name}");
+            assert_eq!(has("llt."), cfg.llt, "{name}");
             assert_eq!(has("pcd_"), cfg.geometric, "{name}");
             let live = cfg.live();
             for (s, stage) in crate::model::config::STAGES.iter().enumerate() {

@@ -100,6 +100,32 @@ impl Conv2d {
         self.forward_bn_by(bn, Some(act), Some(r), ctx, |w, p| conv2d_prepared(x, w, self.stride, self.pad, p))
     }
 
+    /// This layer's convolution of x by weights w with dilation d (the padding scaled alike,
+    /// so the size is kept); candle's own convolution where d > 1 (LLT's dilated stages:
+    /// `llt`'s tests check its gradient).
+    fn conv_dilated(&self, x: &Tensor, w: &Tensor, d: usize) -> Result<Tensor> {
+        match d {
+            1 => conv2d(x, w, self.stride, self.pad),
+            _ => x.conv2d(w, self.pad * d, self.stride, d, 1),
+        }
+    }
+
+    pub fn forward_dilated(&self, x: &Tensor, d: usize) -> Result<Tensor> {
+        self.biased(self.conv_dilated(x, &self.w, d)?)
+    }
+
+    /// [`Conv2d::forward_bn`] with dilation d.
+    pub fn forward_bn_dilated(
+        &self,
+        x: &Tensor,
+        bn: &BatchNorm,
+        act: Option<f64>,
+        d: usize,
+        ctx: &Ctx,
+    ) -> Result<Tensor> {
+        self.forward_bn_by(bn, act, None, ctx, |w, _| self.conv_dilated(x, w, d))
+    }
+
     /// [`Conv2d::forward_bn`] with the convolution done by `conv` on the weights it is given
     /// (this layer's, or BN-scaled ones: for a 1x1 conv of a concatenation never built) and,
     /// for a frozen layer in eval mode, the place to keep their transform; the residual r,
