@@ -391,6 +391,15 @@ mod tests {
             if p.extension().is_some_and(|x| x == "toml") {
                 let cfg = load_config(&p).unwrap_or_else(|e| panic!("{e}"));
                 assert!(!cfg.stages.is_empty() && cfg.work.is_absolute() || cfg.work.starts_with(&dir), "{p:?}");
+                // Every variant a file names builds.
+                for v in cfg
+                    .model
+                    .iter()
+                    .filter_map(|m| m.variant.as_ref())
+                    .chain(cfg.eval.iter().filter_map(|e| e.variant.as_ref()))
+                {
+                    crate::model::NetConfig::named(v).unwrap_or_else(|e| panic!("{p:?}: {e}"));
+                }
                 n += 1;
             }
         }
