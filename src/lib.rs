@@ -12,6 +12,7 @@ pub mod image;
 mod cpu;
 pub mod alloc;
 pub mod progress;
+pub mod dist;
 // Data: files, frames, synthetic scenes, view pairs and the prepared shards.
 pub mod io;
 pub mod ingest;

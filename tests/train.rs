@@ -209,3 +209,84 @@ fn every_variant_trains_a_step_and_evaluates() {
         assert!(rows[0].metrics.rot_err_deg.is_finite(), "{name}");
     }
 }
+
+/// Runs `cfg` as `ranks` ranks, threads of this process (`dist::local`), and returns rank 0's.
+fn train_ranks(work: &Path, out: &Path, cfg: &mbf_pipe::train::TrainConfig, resume: bool, ranks: usize) {
+    let dist = mbf_pipe::dist::local(ranks);
+    std::thread::scope(|s| {
+        let runs: Vec<_> =
+            dist.iter().map(|d| s.spawn(move || mbf_pipe::train::train_dist(work, out, cfg, resume, d))).collect();
+        for (rank, r) in runs.into_iter().enumerate() {
+            r.join().unwrap().unwrap_or_else(|e| panic!("rank {rank}: {e}"));
+        }
+    });
+}
+
+/// Data parallel: 2 ranks of 4 pairs make the steps of one process with batches of 8, the
+/// norms' statistics and the gradients summed over the ranks. The first step's forward is the
+/// same bits here (its loss is compared exactly). Its gradients differ by rounding, which
+/// the norms' backward amplifies where it cancels (the single process rounds its
+/// per-channel sums to f32, the ranks add theirs in f64): after one step each weight is
+/// within 3 % of its own movement (1e-3 typical, 2.4 % worst when written) plus 1e-7.
+/// After that the runs part through the discrete choices of the loss (a match that crosses
+/// the ratio-test cut changes every RANSAC subset drawn by index), not through the sums:
+/// the losses of 3 steps agree within 2.5 % (1.5 % when written), the weights do not stay
+/// within a rounding tolerance. Ranks that skipped a sum fail by far: their own statistics
+/// change the first loss, unsummed gradients leave ranks with different weights (an error
+/// at the checkpoint). A 2-rank run resumed from its checkpoint ends with exactly the bits
+/// of an uninterrupted one.
+#[test]
+fn two_ranks_of_four_pairs_train_like_one_process_with_eight() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let cfg = |steps| mbf_pipe::train::TrainConfig {
+        batch: 8,
+        max_steps: Some(steps),
+        val_every: 100,
+        val_pairs: Some(1),
+        ..Default::default()
+    };
+    let dir = |name: &str| tmp.path().join(name);
+    for (name, steps) in [("init", 0), ("one-1", 1), ("one-3", 3)] {
+        mbf_pipe::train::train(&work, &dir(name), &cfg(steps), false).unwrap();
+    }
+    for (name, steps) in [("two-1", 1), ("two-3", 3)] {
+        train_ranks(&work, &dir(name), &cfg(steps), false, 2);
+    }
+    let network = |name: &str| -> Vec<(String, Vec<f32>)> {
+        let f = mbf_pipe::io::tensors::TensorFile::open(&dir(name).join("last.safetensors")).unwrap();
+        f.names()
+            .into_iter()
+            .filter(|n| !n.starts_with("adam."))
+            .map(|n| (n.clone(), f.f32(&n).unwrap().data))
+            .collect()
+    };
+    let (init, one, two) = (network("init"), network("one-1"), network("two-1"));
+    let mut worst = (0f64, String::new());
+    for (((name, w0), (_, w1)), (_, w2)) in init.iter().zip(&one).zip(&two) {
+        let moved = w0.iter().zip(w1).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
+        let off = w1.iter().zip(w2).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
+        assert!(off <= 0.03 * moved + 1e-7, "{name}: 2 ranks off by {off:e} after a step that moved it {moved:e}");
+        if off > 1e-7 && off / moved > worst.0 {
+            worst = (off / moved, name.clone());
+        }
+    }
+    eprintln!("after a step, 2 ranks vs 1 process: worst weight off by {:.2e} of its movement ({})", worst.0, worst.1);
+    let losses = |name: &str| -> Vec<f64> {
+        let log = std::fs::read_to_string(dir(name).join("metrics.csv")).unwrap();
+        log.lines().filter(|l| l.contains(",train,")).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect()
+    };
+    let (l1, l2) = (losses("one-3"), losses("two-3"));
+    eprintln!("losses: 1 process {l1:?}, 2 ranks {l2:?}");
+    assert!(l1.len() == 3 && l1[0] == l2[0], "first losses {l1:?} vs {l2:?}");
+    assert!(l1.iter().zip(&l2).all(|(a, b)| (a - b).abs() <= 0.025 * a.abs()), "losses {l1:?} vs {l2:?}");
+    // The 1-step run resumed to 3 steps.
+    let two1 = tensors(&dir("two-1").join("last.safetensors"));
+    train_ranks(&work, &dir("two-1"), &cfg(3), true, 2);
+    assert_ne!(tensors(&dir("two-1").join("last.safetensors")), two1);
+    assert_eq!(
+        tensors(&dir("two-1").join("last.safetensors")),
+        tensors(&dir("two-3").join("last.safetensors")),
+        "a resumed 2-rank run ends elsewhere"
+    );
+}

@@ -11,7 +11,7 @@ use crate::model::Ctx;
 use crate::prep::frame::prepared_frames;
 use crate::prep::frame::PrepConfig;
 use crate::synth::{SynthConfig, SynthLayout};
-use crate::train::{backward, batch_loss, net_config, TrainConfig};
+use crate::train::{backward, batch_loss, net_config, BatchSlice, TrainConfig};
 use candle_core::DType;
 use std::time::Instant;
 
@@ -34,7 +34,7 @@ pub fn run(batch: usize, runs: usize) -> Result<String> {
         crate::alloc::reset_peak();
         let ctx = Ctx::training().profiled();
         let t = Instant::now();
-        let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step)?;
+        let (loss, _) = batch_loss(&net, &train.loss, &v0, &v1, &ctx, train.seed, step, BatchSlice::whole(batch))?;
         let f = t.elapsed().as_secs_f64();
         let kept = crate::alloc::live().saturating_sub(base);
         let rate1 = sgemm_all_cores();

@@ -202,7 +202,10 @@ impl BatchNorm {
         let g = ctx.views_per_pair;
         let (y, mu, var) = batch_norm_train(x, &self.weight, &self.bias, r, g, BN_EPS, act)?;
         if ctx.training {
-            self.queue_running_update(&mu, &var, (s / g * h * w) as f64, ctx)?;
+            // In a distributed step the statistics span every rank's slice, each of s images
+            // (the trainer splits batches evenly).
+            let n = (s / g * h * w * crate::dist::ranks()) as f64;
+            self.queue_running_update(&mu, &var, n, ctx)?;
         }
         Ok(y)
     }

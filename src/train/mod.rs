@@ -1,12 +1,16 @@
 //! `mbf-pipe train`: the unsupervised trainer (reference.md 7) over prepared shards. Every
 //! random draw (data order, RANSAC subsets) derives from the seed and the step, so a run
 //! resumed from its last checkpoint ends with the same weights as an uninterrupted one.
+//! Data-parallel over R ranks ([`train_dist`]): each rank runs its slice of every batch, the
+//! norms' batch statistics and the gradients are summed over all ranks (`crate::dist`), and
+//! every rank makes the same Adam update; rank 0 validates, logs and writes the checkpoints.
 
 pub mod adam;
 pub mod checkpoint;
 pub mod log;
 pub mod step;
 
+use crate::dist::{Collective, Single};
 use crate::error::{Error, Result};
 use crate::model::batch::NetBatch;
 use crate::model::net::PointMbf;
@@ -19,10 +23,13 @@ use crate::register::diff::ratio_weights_rows;
 use crate::register::Matches;
 use crate::rng::Rng;
 use adam::{Adam, AdamConfig};
-use candle_core::{DType, Tensor};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Tensor, Var};
 use checkpoint::TrainState;
 use log::MetricRow;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 use step::{match_views, seeded_subsets, weighted_loss, LossConfig, Terms};
 
@@ -142,9 +149,9 @@ impl Trainer<'_> {
         Ok((v0, v1))
     }
 
-    fn loss(&self, pairs: &[PairRecord], ctx: &Ctx, seed: u64, step: u64) -> Result<(Tensor, Terms)> {
+    fn loss(&self, pairs: &[PairRecord], ctx: &Ctx, seed: u64, step: u64, at: BatchSlice) -> Result<(Tensor, Terms)> {
         let (v0, v1) = self.frames(pairs)?;
-        batch_loss(&self.net, &self.cfg.loss, &v0, &v1, ctx, seed, step)
+        batch_loss(&self.net, &self.cfg.loss, &v0, &v1, ctx, seed, step, at)
             .map_err(|e| Error::Invalid(format!("step {step}, pairs {}: {e}", describe(pairs))))
     }
 
@@ -152,15 +159,32 @@ impl Trainer<'_> {
         let mut mean = Terms::default();
         for (i, p) in pairs.iter().enumerate() {
             let ctx = Ctx::inference(BnMode::Eval);
-            let (_, t) = self.loss(std::slice::from_ref(p), &ctx, self.cfg.seed ^ 0x5eed_0000, i as u64)?;
+            let one = BatchSlice::whole(1);
+            let (_, t) = self.loss(std::slice::from_ref(p), &ctx, self.cfg.seed ^ 0x5eed_0000, i as u64, one)?;
             mean.add(&t, 1.0 / pairs.len() as f64);
         }
         Ok(mean)
     }
 }
 
-/// The batch-mean loss of pairs (v0[b], v1[b]) (a graph to differentiate when `ctx` trains)
-/// and its terms. A non-finite loss is an error naming the pair.
+/// Where a rank's pairs sit in the step's batch: the first one's index there (each pair's
+/// RANSAC draws follow it) and the batch's size (the loss is the batch mean).
+#[derive(Clone, Copy, Debug)]
+pub struct BatchSlice {
+    pub first: usize,
+    pub whole: usize,
+}
+
+impl BatchSlice {
+    /// All of a batch of n pairs.
+    pub fn whole(n: usize) -> Self {
+        BatchSlice { first: 0, whole: n }
+    }
+}
+
+/// The loss of pairs (v0[b], v1[b]), pairs `at.first..` of a batch of `at.whole`, as their
+/// share of the batch mean (a graph to differentiate when `ctx` trains), and its terms. A
+/// non-finite loss is an error naming the pair.
 pub fn batch_loss(
     net: &PointMbf,
     cfg: &LossConfig,
@@ -169,16 +193,17 @@ pub fn batch_loss(
     ctx: &Ctx,
     seed: u64,
     step: u64,
+    at: BatchSlice,
 ) -> Result<(Tensor, Terms)> {
     let slots: Vec<&PreparedFrame> = v0.iter().chain(v1).collect();
     let batch = NetBatch::from_frames(&slots)?;
     let f = net.forward(&batch, ctx).map_err(|e| candle(e, "network"))?;
-    let n = v0.len();
+    let n = at.whole;
     let matched = match_all(&f, v0, v1, cfg).map_err(|e| candle(e, "matches"))?;
     let mut total: Option<Tensor> = None;
     let mut terms = Terms::default();
     for (b, (m, w)) in matched.iter().enumerate() {
-        let pair_seed = Rng::derive(seed, step * 1024 + b as u64).next_u64();
+        let pair_seed = Rng::derive(seed, step * 1024 + (at.first + b) as u64).next_u64();
         let (l, t) =
             weighted_loss(w, m, &v0[b], &v1[b], cfg, seeded_subsets(cfg, pair_seed)).map_err(|e| candle(e, "loss"))?;
         if !t.total.is_finite() {
@@ -245,11 +270,104 @@ fn init_params(path: &Path, net: &NetConfig) -> Result<std::sync::Arc<Params>> {
     Params::from_file(path)
 }
 
+/// The gradients of `vars` in `grads` replaced by their sums over all ranks (f32 on the wire,
+/// added in rank order: the same bits on every rank).
+fn sum_grads(c: &dyn Collective, vars: &BTreeMap<String, Var>, grads: &mut GradStore) -> Result<()> {
+    let fail = |e: candle_core::Error| candle(e, "gradients for the all-reduce");
+    let mut flat: Vec<f32> = Vec::new();
+    let mut held = Vec::new();
+    for var in vars.values() {
+        match grads.get(var) {
+            Some(g) => {
+                flat.extend(g.to_dtype(DType::F32).and_then(|g| g.flatten_all()?.to_vec1::<f32>()).map_err(fail)?)
+            }
+            None => flat.resize(flat.len() + var.elem_count(), 0.0),
+        }
+        held.push(grads.get(var).is_some());
+    }
+    let sum = crate::dist::sum_f32(c, &flat)?;
+    let mut at = 0;
+    for (var, held) in vars.values().zip(held) {
+        let n = var.elem_count();
+        if held {
+            let g =
+                Tensor::from_slice(&sum[at..at + n], var.shape(), var.device()).and_then(|g| g.to_dtype(var.dtype()));
+            grads.insert(var, g.map_err(fail)?);
+        }
+        at += n;
+    }
+    Ok(())
+}
+
+/// The batch's loss terms from each rank's share of them.
+fn sum_terms(c: &dyn Collective, t: &Terms) -> Result<Terms> {
+    let s = crate::dist::sum_f64(c, &[t.total, t.rgb, t.depth, t.corr])?;
+    Ok(Terms { total: s[0], rgb: s[1], depth: s[2], corr: s[3] })
+}
+
+/// An error unless every rank holds the same weights (they make the same updates from the
+/// same sums, so a difference is a bug, caught at each checkpoint).
+fn check_same_weights(c: &dyn Collective, vars: &BTreeMap<String, Var>, step: u64) -> Result<()> {
+    use std::hash::Hasher;
+    // DefaultHasher::new has fixed keys: the same bits hash alike in every process.
+    let mut h = std::hash::DefaultHasher::new();
+    for (name, var) in vars {
+        let v: Vec<f32> = var.as_tensor().flatten_all().and_then(|t| t.to_vec1()).map_err(|e| candle(e, name))?;
+        h.write(name.as_bytes());
+        v.iter().for_each(|x| h.write_u32(x.to_bits()));
+    }
+    let h = h.finish();
+    let all = crate::dist::gather_f64(c, &[(h >> 32) as f64, (h & 0xffff_ffff) as f64])?;
+    match all.iter().position(|r| *r != all[0]) {
+        Some(r) => Err(Error::Invalid(format!("at step {step} rank {r}'s weights differ from rank 0's"))),
+        None => Ok(()),
+    }
+}
+
+/// Trains in one process: [`train_dist`] with one rank.
 pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result<TrainSummary> {
+    train_dist(work, out, cfg, resume, &(Arc::new(Single) as Arc<dyn Collective>))
+}
+
+/// Trains as rank `dist.rank()` of `dist.size()`, each taking an equal slice of every batch
+/// from the shared shards; R ranks with B / R pairs each make the steps of one process with
+/// B, up to the rounding of sums split over ranks. A rank that fails stops every rank, and
+/// its error names it.
+pub fn train_dist(
+    work: &Path,
+    out: &Path,
+    cfg: &TrainConfig,
+    resume: bool,
+    dist: &Arc<dyn Collective>,
+) -> Result<TrainSummary> {
+    let r = train_ranks(work, out, cfg, resume, dist);
+    match r {
+        Err(e) if dist.size() > 1 => {
+            let e = Error::Invalid(format!("rank {} of {}: {e}", dist.rank(), dist.size()));
+            dist.abort(&e.to_string());
+            Err(e)
+        }
+        r => r,
+    }
+}
+
+fn train_ranks(
+    work: &Path,
+    out: &Path,
+    cfg: &TrainConfig,
+    resume: bool,
+    dist: &Arc<dyn Collective>,
+) -> Result<TrainSummary> {
     let net_cfg = net_config(cfg)?;
+    let (rank, ranks) = (dist.rank(), dist.size());
     if cfg.batch == 0 {
         return Err(Error::Invalid("batch must be at least 1".into()));
     }
+    if cfg.batch % ranks != 0 {
+        // Equal slices: BatchNorm's running statistics count each rank's images alike.
+        return Err(Error::Invalid(format!("a batch of {} does not split evenly over {ranks} ranks", cfg.batch)));
+    }
+    let lead = rank == 0;
     let train_pairs = pairs::read_manifest(work, &cfg.train_split)?;
     if train_pairs.len() < cfg.batch {
         return Err(Error::Invalid(format!(
@@ -306,11 +424,11 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
     let per_epoch = (train_pairs.len() / cfg.batch) as u64;
     let total = cfg.max_steps.unwrap_or(per_epoch * cfg.epochs as u64);
     let ckpt_every = cfg.checkpoint_every.unwrap_or(cfg.val_every).max(1);
-    let progress = crate::progress::bar(total, "train");
+    let progress = if lead { crate::progress::bar(total, "train") } else { crate::progress::Progress::hidden() };
     progress.set_position(state.step);
     let mut first_val = rows.iter().find(|r| r.split == "valid").map(|r| r.total);
     let mut last_val = rows.iter().rev().find(|r| r.split == "valid").map(|r| r.total);
-    if state.step == 0 && !val_pairs.is_empty() {
+    if state.step == 0 && !val_pairs.is_empty() && lead {
         // Validation at step 0 (as the reference): the untrained network's loss.
         let v = tr.validate(&val_pairs)?;
         rows.push(MetricRow::new(0, "valid", &v, 0.0));
@@ -322,11 +440,19 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
     while state.step < total {
         let s = state.step;
         let pairs = batch_of(&train_pairs, cfg.batch, cfg.seed, s);
+        let per = cfg.batch / ranks;
+        let at = BatchSlice { first: rank * per, whole: cfg.batch };
         let ctx = Ctx::training();
         let t = Instant::now();
-        let (loss, terms) = tr.loss(&pairs, &ctx, cfg.seed, s)?;
-        let grads = backward(&loss).map_err(|e| candle(e, &format!("backward at step {s}")))?;
+        let mine = &pairs[at.first..at.first + per];
+        let (loss, mut terms) = crate::dist::scoped(dist, || tr.loss(mine, &ctx, cfg.seed, s, at))?;
+        let mut grads =
+            crate::dist::scoped(dist, || backward(&loss)).map_err(|e| candle(e, &format!("backward at step {s}")))?;
         let vars = params.vars();
+        if ranks > 1 {
+            sum_grads(dist.as_ref(), &vars, &mut grads)?;
+            terms = sum_terms(dist.as_ref(), &terms)?;
+        }
         adam.update(&vars, &grads).map_err(|e| candle(e, &format!("Adam at step {s}")))?;
         for (name, value) in ctx.bn_updates.borrow().iter() {
             let var = params.var(name).ok_or_else(|| Error::Invalid(format!("no running statistic `{name}`")))?;
@@ -339,7 +465,7 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
         progress.set_message(format!("loss {:.4} ({:.2} steps/s)", terms.total, rate));
         progress.set_position(state.step);
         let end = state.step == total;
-        if (state.step % cfg.val_every.max(1) == 0 || end) && !val_pairs.is_empty() {
+        if (state.step % cfg.val_every.max(1) == 0 || end) && !val_pairs.is_empty() && lead {
             let v = tr.validate(&val_pairs)?;
             rows.push(MetricRow::new(state.step, "valid", &v, 0.0));
             last_val = Some(v.total);
@@ -349,7 +475,11 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
                 checkpoint::save(&out.join(checkpoint::BEST), &params.vars(), &adam, &net_cfg, &state, &rows)?;
             }
         }
-        if state.step % ckpt_every == 0 || state.step % cfg.val_every.max(1) == 0 || end {
+        let checkpoint = state.step % ckpt_every == 0 || state.step % cfg.val_every.max(1) == 0 || end;
+        if checkpoint && ranks > 1 {
+            check_same_weights(dist.as_ref(), &params.vars(), state.step)?;
+        }
+        if checkpoint && lead {
             // The checkpoint first: every logged row is backed by one (a failed save, say
             // on a full disk, leaves the log at the previous checkpoint). A crash between
             // the two writes costs the log one interval's rows, never the weights.
@@ -358,11 +488,13 @@ pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result
         }
     }
     progress.finish_and_clear();
-    if state.step == start_step {
-        checkpoint::save(&last, &params.vars(), &adam, &net_cfg, &state, &rows)?;
+    if lead {
+        if state.step == start_step {
+            checkpoint::save(&last, &params.vars(), &adam, &net_cfg, &state, &rows)?;
+        }
+        log::write(&out.join("metrics.csv"), &rows)?;
+        log::plot(&rows, &out.join("loss.png"))?;
     }
-    log::write(&out.join("metrics.csv"), &rows)?;
-    log::plot(&rows, &out.join("loss.png"))?;
     Ok(TrainSummary {
         steps: state.step,
         resumed_from,

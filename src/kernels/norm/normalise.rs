@@ -5,7 +5,7 @@ use super::{channel_sums, next_act, Dims};
 use crate::kernels::activation::{act_grad, check_output_mask_slope};
 use crate::kernels::{fwd1, fwd2, par_filled, Fill, Kernel1, Kernel2, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// out = k0 u + k1 v + k2 (or, `shift_first`, (k0 u + k2) + k1 v: a norm and then a
 /// residual, as the separate ops round it), with the coefficients k of the value's (g, c),
@@ -65,11 +65,16 @@ fn affine_slabs<T: Real>(
 
 /// Mean and biased variance per (g, c): [2, G, C]. One pass of sums shifted by the plane's
 /// first value, which keeps E[x²] - E[x]² free of cancellation for data far from zero.
-struct Moments(Dims);
+/// Inside a distributed step ([`crate::dist::scoped`]) the moments are over every rank's
+/// values; `count` receives the number of values they span.
+struct Moments {
+    d: Dims,
+    count: OnceLock<f64>,
+}
 
 impl Kernel1 for Moments {
     fn run<T: Real>(&self, x: &[T], shape: &Shape) -> Result<(Vec<T>, Shape)> {
-        let d = self.0;
+        let d = self.d;
         d.check(shape, "channel moments")?;
         let shift: Vec<f64> =
             (0..d.g * d.c).map(|gc| WithDType::to_f64(x[(gc / d.c * d.o * d.c + gc % d.c) * d.i])).collect();
@@ -81,10 +86,47 @@ impl Kernel1 for Moments {
             }
         });
         let n = d.count();
-        let mean = sums.iter().zip(&shift).map(|(s, k)| T::from_f64(k + s[0] / n));
-        let var = sums.iter().map(|s| T::from_f64((s[1] / n - (s[0] / n).powi(2)).max(0.0)));
-        Ok((mean.chain(var).collect(), Shape::from((2, d.g, d.c))))
+        let (mean, var): (Vec<T>, Vec<T>) = match crate::dist::current() {
+            None => {
+                let _ = self.count.set(n);
+                let mean = sums.iter().zip(&shift).map(|(s, k)| T::from_f64(k + s[0] / n));
+                (mean.collect(), sums.iter().map(|s| T::from_f64((s[1] / n - (s[0] / n).powi(2)).max(0.0))).collect())
+            }
+            Some(c) => {
+                let (mean, var, total) = across_ranks(c.as_ref(), n, &shift, &sums)?;
+                let _ = self.count.set(total);
+                (mean.into_iter().map(T::from_f64).collect(), var.into_iter().map(T::from_f64).collect())
+            }
+        };
+        Ok((mean.into_iter().chain(var).collect(), Shape::from((2, d.g, d.c))))
     }
+}
+
+/// Mean and biased variance over all ranks from each rank's count n, shifts and shifted sums
+/// (Chan et al.'s pairwise update, in rank order: each rank's own mean and squared deviations
+/// first, so that no rank's shift enters another's sums), and the total count.
+fn across_ranks(
+    c: &dyn crate::dist::Collective,
+    n: f64,
+    shift: &[f64],
+    sums: &[[f64; 2]],
+) -> Result<(Vec<f64>, Vec<f64>, f64)> {
+    let own: Vec<f64> = std::iter::once(n)
+        .chain(sums.iter().zip(shift).flat_map(|(s, k)| [k + s[0] / n, (s[1] - s[0] * s[0] / n).max(0.0)]))
+        .collect();
+    let ranks = crate::dist::gather_f64(c, &own).map_err(|e| candle_core::Error::Msg(format!("norm moments: {e}")))?;
+    let (mut total, mut mean, mut m2) = (0f64, vec![0f64; shift.len()], vec![0f64; shift.len()]);
+    for r in &ranks {
+        let nr = r[0];
+        let after = total + nr;
+        for (gc, (m, q)) in mean.iter_mut().zip(&mut m2).enumerate() {
+            let delta = r[1 + 2 * gc] - *m;
+            *m += delta * nr / after;
+            *q += r[2 + 2 * gc] + delta * delta * total * nr / after;
+        }
+        total = after;
+    }
+    Ok((mean, m2.iter().map(|q| (q / total).max(0.0)).collect(), total))
 }
 
 impl candle_core::CustomOp1 for Moments {
@@ -157,6 +199,8 @@ pub(super) struct Normalise {
     pub(super) d: Dims,
     eps: f64,
     stats: Arc<Vec<f64>>,
+    /// The number of values the statistics span (all ranks' in a distributed step).
+    count: f64,
     pub(super) act: Option<f64>,
 }
 
@@ -293,7 +337,9 @@ impl Normalise {
         self.input_grad_masked(x, wv, &act_grad(dy, y, self.act)?)
     }
 
-    /// [`Normalise::input_grad`] from dy already through the activation ([`act_grad`]).
+    /// [`Normalise::input_grad`] from dy already through the activation ([`act_grad`]). In a
+    /// distributed step dx takes the sums over all ranks, and the sums returned (for the
+    /// parameters' gradients, which the trainer sums over ranks) are this rank's own.
     pub(super) fn input_grad_masked(&self, x: &Tensor, wv: &[f64], dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
         let d = self.d;
         let mean = Arc::new(self.mean().to_vec());
@@ -302,8 +348,15 @@ impl Normalise {
             .to_dtype(DType::F64)?
             .flatten_all()?
             .to_vec1()?;
-        let (s0, s1) = sums.split_at(d.g * d.c);
-        let (inv, n) = (self.inv_std(), d.count());
+        let all = match crate::dist::current() {
+            None => None,
+            Some(c) => Some(
+                crate::dist::sum_f64(c.as_ref(), &sums)
+                    .map_err(|e| candle_core::Error::Msg(format!("norm backward sums: {e}")))?,
+            ),
+        };
+        let (s0, s1) = all.as_deref().unwrap_or(&sums).split_at(d.g * d.c);
+        let (inv, n) = (self.inv_std(), self.count);
         let k: Vec<[f64; 3]> = (0..d.g * d.c)
             .map(|gc| {
                 let a = wv[gc % d.c] * inv[gc];
@@ -323,8 +376,11 @@ impl Normalise {
         if let Some(s) = act {
             check_output_mask_slope(what, s)?;
         }
-        let stats = x.apply_op1_no_bwd(&Moments(d))?;
-        let op = Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?), act };
+        let moments = Moments { d, count: OnceLock::new() };
+        let stats = x.apply_op1_no_bwd(&moments)?;
+        let count = moments.count.get().copied().unwrap_or(d.count());
+        let op =
+            Normalise { d, eps, stats: Arc::new(stats.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?), count, act };
         Ok((op, stats))
     }
 }
@@ -554,6 +610,111 @@ mod tests {
         );
         let short = inputs[3].narrow(1, 0, 5).unwrap();
         assert!(batch_norm_train(&inputs[0], &inputs[1], &inputs[2], Some(&short), 2, 1e-5, Some(0.0)).is_err());
+    }
+
+    /// Each rank's y = f(inputs) and gradients of sum(y c), the ranks threads of one process
+    /// whose norms take their statistics over all of them (one rank: the plain op).
+    fn ranks_vjp(
+        parts: &[Vec<Tensor>],
+        cs: &[Tensor],
+        f: impl Fn(&[Tensor]) -> Result<Tensor> + Sync,
+    ) -> Vec<Vec<Tensor>> {
+        use candle_core::Var;
+        let dist = crate::dist::local(parts.len());
+        std::thread::scope(|s| {
+            let runs: Vec<_> = parts
+                .iter()
+                .zip(cs)
+                .zip(&dist)
+                .map(|((inputs, c), d)| {
+                    let f = &f;
+                    s.spawn(move || {
+                        crate::dist::scoped(d, || {
+                            let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+                            let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+                            let y = f(&ts).unwrap();
+                            let g = (&y * c).unwrap().sum_all().unwrap().backward().unwrap();
+                            std::iter::once(y).chain(vars.iter().map(|v| g.get(v).unwrap().clone())).collect()
+                        })
+                    })
+                })
+                .collect();
+            runs.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    }
+
+    /// Split over ranks (unevenly, for the rows), the norms equal the whole batch's: values,
+    /// input gradients, and parameter gradients once summed over ranks; each rank alone
+    /// (statistics of its own slice) is far off, so the comparison can fail.
+    #[test]
+    fn norms_split_over_ranks_equal_the_whole_batch() {
+        let cat = |ts: Vec<Tensor>, dim| Tensor::cat(&ts, dim).unwrap();
+        let sum = |ts: Vec<Tensor>| ts.into_iter().reduce(|a, b| (a + b).unwrap()).unwrap();
+        let (n, split) = (50, 20);
+        let rows = uniform(&[n, 6], -1.0, 3.0, 300);
+        let (w, r) = (uniform(&[5, 6], -0.5, 0.5, 301), uniform(&[n, 5], -1.0, 1.0, 302));
+        let c = uniform(&[n, 5], -1.0, 1.0, 303);
+        let by_rows = |t: &Tensor| [t.narrow(0, 0, split).unwrap(), t.narrow(0, split, n - split).unwrap()];
+        let check_rows = |whole: &[Tensor], f: &(dyn Fn(&[Tensor]) -> Result<Tensor> + Sync), shared: &[bool]| {
+            // Both ops below give 5 channels, c's.
+            let want = &ranks_vjp(&[whole.to_vec()], std::slice::from_ref(&c), f)[0];
+            let parts: Vec<Vec<Tensor>> = (0..2)
+                .map(|k| {
+                    whole.iter().zip(shared).map(|(t, &s)| if s { t.clone() } else { by_rows(t)[k].clone() }).collect()
+                })
+                .collect();
+            let cs = by_rows(&c);
+            let got = ranks_vjp(&parts, &cs, f);
+            let alone: Vec<Vec<Tensor>> =
+                (0..2).map(|k| ranks_vjp(&parts[k..k + 1], &cs[k..k + 1], f).remove(0)).collect();
+            let join = |rs: &[Vec<Tensor>]| -> Vec<Tensor> {
+                (0..want.len())
+                    .map(|i| {
+                        let each: Vec<Tensor> = rs.iter().map(|r| r[i].clone()).collect();
+                        if i > 0 && shared[i - 1] {
+                            sum(each)
+                        } else {
+                            cat(each, 0)
+                        }
+                    })
+                    .collect()
+            };
+            let (e, off) = (rel(&join(&got), want), rel(&join(&alone), want));
+            assert!(e.iter().all(|&e| e < 1e-12), "split over ranks: {e:?}");
+            assert!(off[0] > 1e-3, "each rank alone should differ: {off:?}");
+        };
+        check_rows(
+            std::slice::from_ref(&rows.narrow(1, 0, 5).unwrap()),
+            &|t| instance_norm_rows(&t[0], 1e-5, Some(0.1)),
+            &[false],
+        );
+        check_rows(
+            &[rows.clone(), w.clone(), r.clone()],
+            &|t| crate::kernels::norm::linear_instance_norm_add(&t[0], &t[1], &t[2], 1e-5, Some(0.1)),
+            &[false, true, false],
+        );
+        // BatchNorm over 2 view groups of 4 images: rank k holds images 2k, 2k + 1 of each.
+        let x = uniform(&[8, 3, 4, 5], -1.0, 3.0, 310);
+        let (bw, bb) = (uniform(&[3], 0.5, 1.5, 311), uniform(&[3], -0.5, 0.5, 312));
+        let cx = uniform(&[8, 3, 4, 5], -1.0, 1.0, 313);
+        let f = |t: &[Tensor]| Ok(batch_norm_train(&t[0], &t[1], &t[2], None, 2, 1e-5, Some(0.0))?.0);
+        let want = &ranks_vjp(&[vec![x.clone(), bw.clone(), bb.clone()]], std::slice::from_ref(&cx), f)[0];
+        let mine =
+            |t: &Tensor, k: usize| cat(vec![t.narrow(0, 2 * k, 2).unwrap(), t.narrow(0, 4 + 2 * k, 2).unwrap()], 0);
+        let parts: Vec<Vec<Tensor>> = (0..2).map(|k| vec![mine(&x, k), bw.clone(), bb.clone()]).collect();
+        let got = ranks_vjp(&parts, &[mine(&cx, 0), mine(&cx, 1)], f);
+        let back = |i: usize| {
+            let [a, b] = [&got[0][i], &got[1][i]].map(|t| [t.narrow(0, 0, 2).unwrap(), t.narrow(0, 2, 2).unwrap()]);
+            cat(vec![a[0].clone(), b[0].clone(), a[1].clone(), b[1].clone()], 0)
+        };
+        let joined = [
+            back(0),
+            back(1),
+            sum(vec![got[0][2].clone(), got[1][2].clone()]),
+            sum(vec![got[0][3].clone(), got[1][3].clone()]),
+        ];
+        let e = rel(&joined, want);
+        assert!(e.iter().all(|&e| e < 1e-12), "batch norm split over ranks: {e:?}");
     }
 
     #[test]
