@@ -489,8 +489,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     last.display()
                 );
             }
-            let s = mbf_pipe::train::train(&work, &out, &cfg, resume)?;
-            println!("{}", mbf_pipe::pipeline::describe_train(&s));
+            let dist = mbf_pipe::dist::launched()?;
+            let s = mbf_pipe::train::train_dist(&work, &out, &cfg, resume, &dist)?;
+            if dist.rank() == 0 {
+                println!("{}", mbf_pipe::pipeline::describe_train(&s));
+            }
         }
         Cmd::Eval { work, split, method, checkpoint, variant, k_v2g, bn_mode, rotation_error, seed, limit, out } => {
             let opts = EvalOptions {

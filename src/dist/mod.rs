@@ -41,6 +41,29 @@ impl Collective for Single {
     fn abort(&self, _msg: &str) {}
 }
 
+/// The collective of this process: MPI's world when an MPI launcher (mpirun, srun) started
+/// it with the `mpi` feature built in, else one process. Started by a launcher without the
+/// feature, each process would train the whole batch into the same files: an error.
+pub fn launched() -> Result<Arc<dyn Collective>> {
+    let Some(size) = launcher_size() else { return Ok(Arc::new(Single)) };
+    #[cfg(feature = "mpi")]
+    return Ok(Arc::new(mpi::Mpi::world(size)?));
+    #[cfg(not(feature = "mpi"))]
+    match size {
+        1 => Ok(Arc::new(Single)),
+        _ => Err(Error::Invalid(format!(
+            "started as one of {size} MPI ranks, but this mbf-pipe was built without `--features mpi`"
+        ))),
+    }
+}
+
+/// The ranks an MPI launcher says it started (Open MPI's mpirun, or a PMI/PMIx launch such
+/// as `srun --mpi=pmix`), None when none did.
+fn launcher_size() -> Option<usize> {
+    let var = |v: &str| std::env::var(v).ok()?.parse::<usize>().ok();
+    var("OMPI_COMM_WORLD_SIZE").or_else(|| var("PMI_SIZE")).or_else(|| var("PMIX_RANK").map(|_| 0))
+}
+
 /// The element-wise sum over ranks of `data`, added in rank order in f64.
 pub fn sum_f64(c: &dyn Collective, data: &[f64]) -> Result<Vec<f64>> {
     count_sent(std::mem::size_of_val(data));

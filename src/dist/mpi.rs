@@ -18,22 +18,19 @@ unsafe impl Send for Mpi {}
 unsafe impl Sync for Mpi {}
 
 impl Mpi {
-    /// MPI's world, once per process; None when this process was not started by an MPI
-    /// launcher with more than one rank (a plain `mbf-pipe train` is one process).
-    pub fn world() -> Result<Option<Mpi>> {
-        if std::env::var_os("OMPI_COMM_WORLD_SIZE").is_none()
-            && std::env::var_os("PMI_SIZE").is_none()
-            && std::env::var_os("PMIX_RANK").is_none()
-        {
-            return Ok(None);
-        }
+    /// MPI's world, once per process, whose launcher said it started `size` ranks (0: it did
+    /// not say); a world of another size is an error, not a run of lone processes.
+    pub fn world(size: usize) -> Result<Mpi> {
         let (universe, level) = mpi::initialize_with_threading(mpi::Threading::Funneled)
             .ok_or_else(|| Error::Invalid("MPI was initialised already".into()))?;
         if level < mpi::Threading::Funneled {
             return Err(Error::Invalid(format!("the MPI library gives threading {level:?}, not Funneled")));
         }
         let world = universe.world();
-        Ok(Some(Mpi { world, _universe: universe }))
+        if size != 0 && world.size() as usize != size {
+            return Err(Error::Invalid(format!("the launcher started {size} ranks, MPI's world has {}", world.size())));
+        }
+        Ok(Mpi { world, _universe: universe })
     }
 }
 

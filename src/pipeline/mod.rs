@@ -232,8 +232,12 @@ fn default_spacing() -> usize {
 pub fn describe_train(s: &crate::train::TrainSummary) -> String {
     let f = |v: Option<f64>| v.map(|x| format!("{x:.4}")).unwrap_or_else(|| "-".into());
     let from = s.resumed_from.map(|k| format!(" (resumed at step {k})")).unwrap_or_default();
+    let ranks = match s.ranks {
+        1 => String::new(),
+        r => format!(" on {r} ranks ({} bytes all-gathered from each rank per step)", s.sent_per_step),
+    };
     format!(
-        "train: {} steps{from}; validation loss {} -> {} (best {}) -> {}",
+        "train: {} steps{from}{ranks}; validation loss {} -> {} (best {}) -> {}",
         s.steps,
         f(s.first_val),
         f(s.last_val),

@@ -104,6 +104,9 @@ pub struct TrainSummary {
     pub last_val: Option<f64>,
     pub best_val: Option<f64>,
     pub out: PathBuf,
+    /// Ranks, and the bytes this rank gave to the collectives per step (0 for one process).
+    pub ranks: usize,
+    pub sent_per_step: u64,
 }
 
 pub(crate) fn net_config(cfg: &TrainConfig) -> Result<NetConfig> {
@@ -437,6 +440,7 @@ fn train_ranks(
     }
     let started = Instant::now();
     let start_step = state.step;
+    let sent_before = crate::dist::bytes_sent();
     while state.step < total {
         let s = state.step;
         let pairs = batch_of(&train_pairs, cfg.batch, cfg.seed, s);
@@ -502,5 +506,7 @@ fn train_ranks(
         last_val,
         best_val: state.best_val,
         out: out.to_owned(),
+        ranks,
+        sent_per_step: (crate::dist::bytes_sent() - sent_before) / (state.step - start_step).max(1),
     })
 }
