@@ -57,11 +57,16 @@ pub fn launched() -> Result<Arc<dyn Collective>> {
     }
 }
 
-/// The ranks an MPI launcher says it started (Open MPI's mpirun, or a PMI/PMIx launch such
-/// as `srun --mpi=pmix`), None when none did.
+/// The ranks a launcher says it started: Open MPI's mpirun, a PMI launch, or srun's tasks
+/// (a plain `srun -n 2` without `--mpi=pmix` then fails MPI's size check instead of running
+/// two lone trainers over the same files); 0 for a PMIx launch that does not say; None when
+/// no launcher started this process.
 fn launcher_size() -> Option<usize> {
     let var = |v: &str| std::env::var(v).ok()?.parse::<usize>().ok();
-    var("OMPI_COMM_WORLD_SIZE").or_else(|| var("PMI_SIZE")).or_else(|| var("PMIX_RANK").map(|_| 0))
+    var("OMPI_COMM_WORLD_SIZE")
+        .or_else(|| var("PMI_SIZE"))
+        .or_else(|| var("SLURM_STEP_NUM_TASKS"))
+        .or_else(|| var("PMIX_RANK").map(|_| 0))
 }
 
 /// The element-wise sum over ranks of `data`, added in rank order in f64.
