@@ -12,6 +12,9 @@ use crate::error::{Error, Result};
 use std::cell::{Cell, RefCell};
 use std::sync::{Arc, Condvar, Mutex};
 
+/// A collective as the ranks' code holds it.
+pub type Dist = Arc<dyn Collective>;
+
 pub trait Collective: Send + Sync {
     fn rank(&self) -> usize;
     fn size(&self) -> usize;
@@ -44,7 +47,7 @@ impl Collective for Single {
 /// The collective of this process: MPI's world when an MPI launcher (mpirun, srun) started
 /// it with the `mpi` feature built in, else one process. Started by a launcher without the
 /// feature, each process would train the whole batch into the same files: an error.
-pub fn launched() -> Result<Arc<dyn Collective>> {
+pub fn launched() -> Result<Dist> {
     let Some(size) = launcher_size() else { return Ok(Arc::new(Single)) };
     #[cfg(feature = "mpi")]
     return Ok(Arc::new(mpi::Mpi::world(size)?));
@@ -101,7 +104,7 @@ fn add_ranks<T>(all: &[T], n: usize, f: impl Fn(&T) -> f64) -> Vec<f64> {
 
 thread_local! {
     /// The collective of the training step running on this thread ([`scoped`]).
-    static CURRENT: RefCell<Option<Arc<dyn Collective>>> = const { RefCell::new(None) };
+    static CURRENT: RefCell<Option<Dist>> = const { RefCell::new(None) };
     /// Bytes this thread has given to collectives ([`bytes_sent`]).
     static SENT: Cell<u64> = const { Cell::new(0) };
 }
@@ -119,8 +122,8 @@ pub fn bytes_sent() -> u64 {
 /// Runs f with `c` as the collective of the norms' batch statistics on this thread. A scope,
 /// not an argument, because the norms sit under every block's forward and in candle's
 /// backward; outside it (validation, inference) the statistics are the process's own.
-pub fn scoped<R>(c: &Arc<dyn Collective>, f: impl FnOnce() -> R) -> R {
-    struct Restore(Option<Arc<dyn Collective>>);
+pub fn scoped<R>(c: &Dist, f: impl FnOnce() -> R) -> R {
+    struct Restore(Option<Dist>);
     impl Drop for Restore {
         fn drop(&mut self) {
             CURRENT.with(|cur| *cur.borrow_mut() = self.0.take());
@@ -132,7 +135,7 @@ pub fn scoped<R>(c: &Arc<dyn Collective>, f: impl FnOnce() -> R) -> R {
 }
 
 /// The collective of the step running on this thread, when it has more than one rank.
-pub fn current() -> Option<Arc<dyn Collective>> {
+pub fn current() -> Option<Dist> {
     CURRENT.with(|c| c.borrow().clone())
 }
 
@@ -142,9 +145,9 @@ pub fn ranks() -> usize {
 }
 
 /// R ranks as threads of one process, for tests of the distributed path without MPI.
-pub fn local(size: usize) -> Vec<Arc<dyn Collective>> {
+pub fn local(size: usize) -> Vec<Dist> {
     let shared = Arc::new(Board { state: Mutex::new(BoardState::default()), turn: Condvar::new(), size });
-    (0..size).map(|rank| Arc::new(Local { rank, board: shared.clone() }) as Arc<dyn Collective>).collect()
+    (0..size).map(|rank| Arc::new(Local { rank, board: shared.clone() }) as Dist).collect()
 }
 
 struct Local {

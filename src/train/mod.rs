@@ -10,7 +10,7 @@ pub mod checkpoint;
 pub mod log;
 pub mod step;
 
-use crate::dist::{Collective, Single};
+use crate::dist::{Collective, Dist, Single};
 use crate::error::{Error, Result};
 use crate::model::batch::NetBatch;
 use crate::model::net::PointMbf;
@@ -329,20 +329,14 @@ fn check_same_weights(c: &dyn Collective, vars: &BTreeMap<String, Var>, step: u6
 
 /// Trains in one process: [`train_dist`] with one rank.
 pub fn train(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool) -> Result<TrainSummary> {
-    train_dist(work, out, cfg, resume, &(Arc::new(Single) as Arc<dyn Collective>))
+    train_dist(work, out, cfg, resume, &(Arc::new(Single) as Dist))
 }
 
 /// Trains as rank `dist.rank()` of `dist.size()`, each taking an equal slice of every batch
 /// from the shared shards; R ranks with B / R pairs each make the steps of one process with
 /// B, up to the rounding of sums split over ranks. A rank that fails stops every rank, and
 /// its error names it.
-pub fn train_dist(
-    work: &Path,
-    out: &Path,
-    cfg: &TrainConfig,
-    resume: bool,
-    dist: &Arc<dyn Collective>,
-) -> Result<TrainSummary> {
+pub fn train_dist(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool, dist: &Dist) -> Result<TrainSummary> {
     let r = train_ranks(work, out, cfg, resume, dist);
     match r {
         Err(e) if dist.size() > 1 => {
@@ -354,13 +348,7 @@ pub fn train_dist(
     }
 }
 
-fn train_ranks(
-    work: &Path,
-    out: &Path,
-    cfg: &TrainConfig,
-    resume: bool,
-    dist: &Arc<dyn Collective>,
-) -> Result<TrainSummary> {
+fn train_ranks(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool, dist: &Dist) -> Result<TrainSummary> {
     let net_cfg = net_config(cfg)?;
     let (rank, ranks) = (dist.rank(), dist.size());
     if cfg.batch == 0 {
