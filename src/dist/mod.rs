@@ -175,8 +175,7 @@ struct BoardState {
 impl Local {
     fn exchange(&self, data: Vec<f64>) -> Result<Vec<f64>> {
         let b = &*self.board;
-        let fail =
-            |s: &BoardState| Error::Invalid(format!("rank {}: {}", self.rank, s.failed.as_deref().unwrap_or("")));
+        let fail = |s: &BoardState| Error::Invalid(s.failed.clone().unwrap_or_default());
         let mut s = b.state.lock().map_err(|_| Error::Invalid("a rank panicked".into()))?;
         // Wait until the previous round has been read by everyone.
         while s.read != 0 && s.failed.is_none() {

@@ -340,9 +340,8 @@ pub fn train_dist(work: &Path, out: &Path, cfg: &TrainConfig, resume: bool, dist
     let r = train_ranks(work, out, cfg, resume, dist);
     match r {
         Err(e) if dist.size() > 1 => {
-            let e = Error::Invalid(format!("rank {} of {}: {e}", dist.rank(), dist.size()));
             dist.abort(&e.to_string());
-            Err(e)
+            Err(Error::Invalid(format!("rank {} of {}: {e}", dist.rank(), dist.size())))
         }
         r => r,
     }
