@@ -86,18 +86,18 @@ impl Kernel1 for Moments {
             }
         });
         let n = d.count();
-        let (mean, var): (Vec<T>, Vec<T>) = match crate::dist::current() {
+        let (mean, var, total): (Vec<T>, Vec<T>, f64) = match crate::dist::current() {
             None => {
-                let _ = self.count.set(n);
                 let mean = sums.iter().zip(&shift).map(|(s, k)| T::from_f64(k + s[0] / n));
-                (mean.collect(), sums.iter().map(|s| T::from_f64((s[1] / n - (s[0] / n).powi(2)).max(0.0))).collect())
+                let var = sums.iter().map(|s| T::from_f64((s[1] / n - (s[0] / n).powi(2)).max(0.0)));
+                (mean.collect(), var.collect(), n)
             }
             Some(c) => {
                 let (mean, var, total) = across_ranks(c.as_ref(), n, &shift, &sums)?;
-                let _ = self.count.set(total);
-                (mean.into_iter().map(T::from_f64).collect(), var.into_iter().map(T::from_f64).collect())
+                (mean.into_iter().map(T::from_f64).collect(), var.into_iter().map(T::from_f64).collect(), total)
             }
         };
+        self.count.get_or_init(|| total);
         Ok((mean.into_iter().chain(var).collect(), Shape::from((2, d.g, d.c))))
     }
 }
