@@ -290,3 +290,29 @@ fn two_ranks_of_four_pairs_train_like_one_process_with_eight() {
         "a resumed 2-rank run ends elsewhere"
     );
 }
+
+/// A rank that fails stops the others with its error instead of leaving them waiting in a
+/// collective: here rank 1 cannot read its split while rank 0 has started training.
+#[test]
+fn a_failing_rank_stops_the_others_with_its_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let out = tmp.path().join("run");
+    let good = mbf_pipe::train::TrainConfig { batch: 2, max_steps: Some(2), val_pairs: Some(1), ..Default::default() };
+    let bad = mbf_pipe::train::TrainConfig { train_split: "nosuch".into(), ..good.clone() };
+    let dist = mbf_pipe::dist::local(2);
+    let errors: Vec<String> = std::thread::scope(|s| {
+        let runs: Vec<_> = dist
+            .iter()
+            .zip([&good, &bad])
+            .map(|(d, cfg)| {
+                let (work, out) = (&work, &out);
+                s.spawn(move || mbf_pipe::train::train_dist(work, out, cfg, false, d).err().map(|e| e.to_string()))
+            })
+            .collect();
+        runs.into_iter().map(|h| h.join().unwrap().expect("every rank must fail")).collect()
+    });
+    assert!(errors[1].starts_with("rank 1 of 2: ") && errors[1].contains("nosuch"), "{}", errors[1]);
+    assert!(errors[0].starts_with("rank 0 of 2: ") && errors[0].contains("rank 1 failed: "), "{}", errors[0]);
+    assert!(errors[0].contains("nosuch.parquet: no such manifest"), "{}", errors[0]);
+}
