@@ -138,7 +138,9 @@ impl candle_core::CustomOp1 for Moments {
     }
 }
 
-/// The backward sums per (g, c) on (dy, x): [sum dy, sum dy (x - mean)] as [2, G, C].
+/// The backward sums per (g, c) on (dy, x): [sum dy, sum dy (x - mean)] as [2, G, C]; in a
+/// distributed step over all ranks, added in f64 before the one rounding to x's dtype that
+/// the single process makes, so both round the same sum (up to the f64 order of its parts).
 struct GradSums {
     d: Dims,
     mean: Arc<Vec<f64>>,
@@ -155,8 +157,13 @@ impl Kernel2 for GradSums {
                 [g, g * (WithDType::to_f64(v) - m)]
             }
         });
-        let out = sums.iter().map(|s| s[0]).chain(sums.iter().map(|s| s[1])).map(T::from_f64).collect();
-        Ok((out, Shape::from((2, self.d.g, self.d.c))))
+        let flat: Vec<f64> = sums.iter().map(|s| s[0]).chain(sums.iter().map(|s| s[1])).collect();
+        let flat = match crate::dist::current() {
+            None => flat,
+            Some(c) => crate::dist::sum_f64(c.as_ref(), &flat)
+                .map_err(|e| candle_core::Error::Msg(format!("norm backward sums: {e}")))?,
+        };
+        Ok((flat.into_iter().map(T::from_f64).collect(), Shape::from((2, self.d.g, self.d.c))))
     }
 }
 
@@ -338,8 +345,9 @@ impl Normalise {
     }
 
     /// [`Normalise::input_grad`] from dy already through the activation ([`act_grad`]). In a
-    /// distributed step dx takes the sums over all ranks, and the sums returned (for the
-    /// parameters' gradients, which the trainer sums over ranks) are this rank's own.
+    /// distributed step the sums are all ranks', and those returned for the parameters'
+    /// gradients are rank 0's alone, zeros elsewhere: the trainer's sum over ranks is then
+    /// the single process's value exactly.
     pub(super) fn input_grad_masked(&self, x: &Tensor, wv: &[f64], dy: &Tensor) -> Result<(Tensor, Vec<f64>)> {
         let d = self.d;
         let mean = Arc::new(self.mean().to_vec());
@@ -348,14 +356,7 @@ impl Normalise {
             .to_dtype(DType::F64)?
             .flatten_all()?
             .to_vec1()?;
-        let all = match crate::dist::current() {
-            None => None,
-            Some(c) => Some(
-                crate::dist::sum_f64(c.as_ref(), &sums)
-                    .map_err(|e| candle_core::Error::Msg(format!("norm backward sums: {e}")))?,
-            ),
-        };
-        let (s0, s1) = all.as_deref().unwrap_or(&sums).split_at(d.g * d.c);
+        let (s0, s1) = sums.split_at(d.g * d.c);
         let (inv, n) = (self.inv_std(), self.count);
         let k: Vec<[f64; 3]> = (0..d.g * d.c)
             .map(|gc| {
@@ -365,7 +366,10 @@ impl Normalise {
             })
             .collect();
         let dx = dy.apply_op2_no_bwd(x, &Affine { d, k })?;
-        Ok((dx, sums))
+        match crate::dist::current() {
+            Some(c) if c.rank() != 0 => Ok((dx, vec![0.0; sums.len()])),
+            _ => Ok((dx, sums)),
+        }
     }
 }
 
