@@ -209,3 +209,120 @@ fn every_variant_trains_a_step_and_evaluates() {
         assert!(rows[0].metrics.rot_err_deg.is_finite(), "{name}");
     }
 }
+
+/// Runs `cfg` as `ranks` ranks, threads of this process (`dist::local`), and returns rank 0's.
+fn train_ranks(work: &Path, out: &Path, cfg: &mbf_pipe::train::TrainConfig, resume: bool, ranks: usize) {
+    let dist = mbf_pipe::dist::local(ranks);
+    std::thread::scope(|s| {
+        let runs: Vec<_> =
+            dist.iter().map(|d| s.spawn(move || mbf_pipe::train::train_dist(work, out, cfg, resume, d))).collect();
+        for (rank, r) in runs.into_iter().enumerate() {
+            r.join().unwrap().unwrap_or_else(|e| panic!("rank {rank}: {e}"));
+        }
+    });
+}
+
+/// Data parallel: 2 ranks of 4 pairs make the steps of one process with batches of 8, the
+/// norms' statistics and the gradients summed over the ranks. Where the summation order
+/// allows, the bits are the same: the first step's forward (its loss is compared exactly),
+/// the norms' statistics and backward sums (rounded once from f64, as the single process
+/// does), the BatchNorm parameters' gradients (rank 0's, plus zeros). The weights' gradients
+/// are sums split at another place, and before a norm they cancel heavily: after one step
+/// each weight is within 3 % of its own movement plus 1e-7 (1.0 % worst when written, the
+/// first KPConv, whose gradient feeds an instance norm). After that the runs part through
+/// the loss's discrete choices (a match crossing the ratio-test cut reorders every RANSAC
+/// subset drawn by index), as any change of summation order would: the second step's loss
+/// agrees within 2 % (0.07 % when written), the third within 10 % (5.7 %), a coarse bound.
+/// Ranks that skipped a sum fail by far: their own statistics change the first loss,
+/// unsummed gradients leave ranks with different weights (an error at the checkpoint). A
+/// 2-rank run resumed from its checkpoint ends with exactly the bits of an uninterrupted one.
+#[test]
+fn two_ranks_of_four_pairs_train_like_one_process_with_eight() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let cfg = |steps| mbf_pipe::train::TrainConfig {
+        batch: 8,
+        max_steps: Some(steps),
+        val_every: 100,
+        val_pairs: Some(1),
+        ..Default::default()
+    };
+    let dir = |name: &str| tmp.path().join(name);
+    for (name, steps) in [("init", 0), ("one-1", 1), ("one-3", 3)] {
+        mbf_pipe::train::train(&work, &dir(name), &cfg(steps), false).unwrap();
+    }
+    for (name, steps) in [("two-1", 1), ("two-3", 3)] {
+        train_ranks(&work, &dir(name), &cfg(steps), false, 2);
+    }
+    let network = |name: &str| -> Vec<(String, Vec<f32>)> {
+        let f = mbf_pipe::io::tensors::TensorFile::open(&dir(name).join("last.safetensors")).unwrap();
+        f.names()
+            .into_iter()
+            .filter(|n| !n.starts_with("adam."))
+            .map(|n| (n.clone(), f.f32(&n).unwrap().data))
+            .collect()
+    };
+    let (init, one, two) = (network("init"), network("one-1"), network("two-1"));
+    let mut worst = (0f64, String::new());
+    for (((name, w0), (_, w1)), (_, w2)) in init.iter().zip(&one).zip(&two) {
+        let moved = w0.iter().zip(w1).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
+        let off = w1.iter().zip(w2).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
+        assert!(off <= 0.03 * moved + 1e-7, "{name}: 2 ranks off by {off:e} after a step that moved it {moved:e}");
+        if off > 1e-7 && off / moved > worst.0 {
+            worst = (off / moved, name.clone());
+        }
+    }
+    let same = one.iter().zip(&two).filter(|(a, b)| a.1.iter().zip(&b.1).all(|(x, y)| x.to_bits() == y.to_bits()));
+    eprintln!(
+        "after a step, 2 ranks vs 1 process: {} of {} tensors the same bits; worst weight off by {:.2e} of its movement ({})",
+        same.count(),
+        one.len(),
+        worst.0,
+        worst.1
+    );
+    let losses = |name: &str| -> Vec<f64> {
+        let log = std::fs::read_to_string(dir(name).join("metrics.csv")).unwrap();
+        log.lines().filter(|l| l.contains(",train,")).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect()
+    };
+    let (l1, l2) = (losses("one-3"), losses("two-3"));
+    eprintln!("losses: 1 process {l1:?}, 2 ranks {l2:?}");
+    assert!(l1.len() == 3 && l1[0] == l2[0], "first losses {l1:?} vs {l2:?}");
+    for (k, within) in [(1, 0.02), (2, 0.1)] {
+        assert!((l1[k] - l2[k]).abs() <= within * l1[k], "step {}: losses {l1:?} vs {l2:?}", k + 1);
+    }
+    // The 1-step run resumed to 3 steps.
+    let two1 = tensors(&dir("two-1").join("last.safetensors"));
+    train_ranks(&work, &dir("two-1"), &cfg(3), true, 2);
+    assert_ne!(tensors(&dir("two-1").join("last.safetensors")), two1);
+    assert_eq!(
+        tensors(&dir("two-1").join("last.safetensors")),
+        tensors(&dir("two-3").join("last.safetensors")),
+        "a resumed 2-rank run ends elsewhere"
+    );
+}
+
+/// A rank that fails stops the others with its error instead of leaving them waiting in a
+/// collective: here rank 1 cannot read its split while rank 0 has started training.
+#[test]
+fn a_failing_rank_stops_the_others_with_its_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let work = prepared(tmp.path());
+    let out = tmp.path().join("run");
+    let good = mbf_pipe::train::TrainConfig { batch: 2, max_steps: Some(2), val_pairs: Some(1), ..Default::default() };
+    let bad = mbf_pipe::train::TrainConfig { train_split: "nosuch".into(), ..good.clone() };
+    let dist = mbf_pipe::dist::local(2);
+    let errors: Vec<String> = std::thread::scope(|s| {
+        let runs: Vec<_> = dist
+            .iter()
+            .zip([&good, &bad])
+            .map(|(d, cfg)| {
+                let (work, out) = (&work, &out);
+                s.spawn(move || mbf_pipe::train::train_dist(work, out, cfg, false, d).err().map(|e| e.to_string()))
+            })
+            .collect();
+        runs.into_iter().map(|h| h.join().unwrap().expect("every rank must fail")).collect()
+    });
+    assert!(errors[1].starts_with("rank 1 of 2: ") && errors[1].contains("nosuch"), "{}", errors[1]);
+    assert!(errors[0].starts_with("rank 0 of 2: ") && errors[0].contains("rank 1 failed: "), "{}", errors[0]);
+    assert!(errors[0].contains("nosuch.parquet: no such manifest"), "{}", errors[0]);
+}
