@@ -22,8 +22,6 @@ use super::Registration;
 /// 11 bins for each of the three Darboux-frame angles.
 pub const FPFH_BINS: usize = 33;
 const ANGLE_BINS: usize = 11;
-/// RANSAC hypotheses evaluated between early-stop checks; iteration `i` always draws from
-/// `Rng::derive(seed, i)`, so results do not depend on this or on thread scheduling.
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FpfhConfig {

@@ -1,5 +1,7 @@
-//! Registration of one pair from its per-pixel descriptors (reference spec 4 and 5):
-//! ratio-test correspondences, then randomised weighted Procrustes.
+//! Registration of one pair: the learned method from its per-pixel descriptors (reference
+//! spec 4 and 5: ratio-test correspondences, then randomised weighted Procrustes), and the
+//! classical methods beside it (`baseline`: ICP, point-to-plane ICP, FPFH), all on the one
+//! RANSAC loop of `ransac`.
 
 pub mod baseline;
 pub mod cloud;

@@ -280,13 +280,14 @@ fn sum_grads(c: &dyn Collective, vars: &BTreeMap<String, Var>, grads: &mut GradS
     let mut flat: Vec<f32> = Vec::new();
     let mut held = Vec::new();
     for var in vars.values() {
-        match grads.get(var) {
+        let g = grads.get(var);
+        held.push(g.is_some());
+        match g {
             Some(g) => {
                 flat.extend(g.to_dtype(DType::F32).and_then(|g| g.flatten_all()?.to_vec1::<f32>()).map_err(fail)?)
             }
             None => flat.resize(flat.len() + var.elem_count(), 0.0),
         }
-        held.push(grads.get(var).is_some());
     }
     let sum = crate::dist::sum_f32(c, &flat)?;
     let mut at = 0;
